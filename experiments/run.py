@@ -1,0 +1,131 @@
+"""Train one algorithm on one env, several seeds vmapped, with live progress and a run directory.
+
+    python -m experiments.run --env=unicycle [--algo=nblc] [--seeds=N] [--total-steps=N]
+        [--num-envs=N] [--out=DIR] [--config=FILE] [--set KEY=VALUE ...] [--resume DIR]
+
+Writes to the run directory: config.json, run.json, curves.csv (one row per evaluation and
+seed, appended as training goes), summary.json, curves.png, checkpoints/ (orbax), tb/
+(TensorBoard). Exit codes: 0 done, 1 training diverged (NaN), 2 bad input, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any, Sequence
+
+DEFAULT_ALGO = "nblc"
+DEFAULT_SEEDS = 5
+
+
+class UsageError(Exception):
+    """A user mistake on the command line: reported in one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse would print usage and exit; we raise instead
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m experiments.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="unicycle", help="registered name, brax:NAME or module:Factory")
+    p.add_argument("--env-kwargs", default=None, help="JSON object of env constructor arguments")
+    p.add_argument("--algo", default=None, help=f"algorithm (default {DEFAULT_ALGO})")
+    p.add_argument("--seeds", type=int, default=None, help=f"seeds trained at once (default {DEFAULT_SEEDS})")
+    p.add_argument("--seed", type=int, default=0, help="base seed; seed i uses key split(seed)[i]")
+    p.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
+    p.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed")
+    p.add_argument("--config", default=None, help="JSON file of config values")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value (JSON literal), repeatable")
+    p.add_argument("--out", default=None, help="run directory (default runs/ENV-ALGO-TIME)")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--checkpoint-every", type=int, default=1, help="evaluations between checkpoints")
+    p.add_argument("--quiet", action="store_true", help="no per-evaluation progress lines")
+    return p
+
+
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
+    """(env, config, run metadata) from the parsed arguments; raises on bad input."""
+    import envs
+    from nblc_jax.config import Config, ConfigError, load_json_object
+
+    if args.resume:
+        meta_path = os.path.join(args.resume, "run.json")
+        if not os.path.exists(meta_path):
+            raise UsageError(f"--resume {args.resume}: no run.json there (not a run directory)")
+        meta = load_json_object(meta_path)
+        config = Config.from_json(os.path.join(args.resume, "config.json"))
+        env = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
+        meta["out"] = args.resume
+        return env, config, meta
+
+    env_kwargs = {}
+    if args.env_kwargs:
+        try:
+            env_kwargs = json.loads(args.env_kwargs)
+        except json.JSONDecodeError as e:
+            raise UsageError(f"--env-kwargs is not valid JSON: {e.msg}") from None
+        if not isinstance(env_kwargs, dict):
+            raise UsageError("--env-kwargs must be a JSON object")
+    for name in ("seeds", "total_steps", "num_envs", "checkpoint_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name.replace('_', '-')}={value}: must be >= 1")
+    values: dict[str, Any] = dict(envs.default_overrides(args.env))
+    values["algo"] = DEFAULT_ALGO
+    if args.config:
+        values.update(load_json_object(args.config))
+    if args.algo is not None:
+        values["algo"] = args.algo
+    if args.total_steps is not None:
+        values["total_env_steps"] = args.total_steps
+    if args.num_envs is not None:
+        values["num_envs"] = args.num_envs
+    values.update(parse_set(args.set))
+    config = Config.from_dict(values)
+    env = envs.make_from_spec(args.env, env_kwargs)
+    envs.check_compatible(env, config.spec, args.env)
+    seeds = args.seeds if args.seeds is not None else DEFAULT_SEEDS
+    out = args.out or os.path.join(
+        "runs", f"{args.env.replace(':', '_').replace('.', '_')}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    meta = {"env": args.env, "env_kwargs": env_kwargs, "seeds": seeds, "seed": args.seed,
+            "out": out, "checkpoint_every": args.checkpoint_every}
+    return env, config, meta
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from nblc_jax.config import ConfigError
+    import envs
+
+    try:
+        args = build_parser().parse_args(argv)
+        env, config, meta = resolve(args)
+    except (UsageError, ConfigError, envs.EnvError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from experiments.runner import Run
+
+    return Run(env, config, meta, quiet=args.quiet).execute(resume=bool(args.resume))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,262 @@
+"""The host-side loop of a run: compile, train chunk by chunk, log, checkpoint, summarise.
+
+Training runs as `num_evals` calls of one compiled program (`run_chunk`, vmapped over seeds):
+`iters_per_eval` iterations then an evaluation. Between calls the host appends to curves.csv,
+writes TensorBoard scalars, prints a progress line and saves a checkpoint, so a run killed at any
+point keeps everything up to its last evaluation, and `--resume` continues from the last
+checkpoint with bit-identical results on CPU.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from nblc_jax import metrics as M
+from nblc_jax.checkpoint import Checkpointer
+from nblc_jax.config import Config
+from nblc_jax.trainer import has_goal_metric, make_trainer
+
+CURVE_FIELDS = [
+    "seed", "eval_index", "env_steps", "wall_s", "eval_return_mean", "eval_return_std",
+    "eval_violation_rate", "eval_goal_reach_rate", "eval_episodes_with_violation",
+    "train_violation_rate", "train_episode_return", "train_episodes", "intervention_rate",
+    "infeasible_rate",
+]
+
+
+class Diverged(RuntimeError):
+    """Training produced a non-finite number."""
+
+
+def _seed_slice(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+class Run:
+    def __init__(self, env, config: Config, meta: dict[str, Any], quiet: bool = False):
+        self.env, self.config, self.meta, self.quiet = env, config, meta, quiet
+        self.out = meta["out"]
+        self.seeds = int(meta["seeds"])
+        self.has_goal = has_goal_metric(env)
+        self.trainer = make_trainer(config, env)
+        self.timings = {"compile_s": 0.0, "train_s": 0.0}
+
+    # ------------------------------------------------------------------ io
+    def _path(self, name: str) -> str:
+        return os.path.join(self.out, name)
+
+    def _write_json(self, name: str, obj: Any) -> None:
+        tmp = self._path(name + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2)
+        os.replace(tmp, self._path(name))
+
+    def _log(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, flush=True)
+
+    def _compile(self, fn, *args):
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        self.timings["compile_s"] += time.perf_counter() - t0
+        return compiled
+
+    # ------------------------------------------------------------------ rows
+    def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
+        rows = []
+        delta = M.totals_delta(m["totals"], prev_totals) if prev_totals is not None else None
+        for i in range(self.seeds):
+            ev = M.eval_summary(_seed_slice(m["eval"], i), self.has_goal)
+            row = {
+                "seed": i, "eval_index": index, "env_steps": int(m["totals"].env_steps[i]),
+                "wall_s": round(wall, 3), "eval_return_mean": ev["episode_return_mean"],
+                "eval_return_std": ev["episode_return_std"],
+                "eval_violation_rate": ev["violation_rate"],
+                "eval_goal_reach_rate": ev["goal_reach_rate"],
+                "eval_episodes_with_violation": ev["episodes_with_violation"],
+            }
+            if delta is not None and delta["env_steps"][i] > 0:
+                steps = delta["env_steps"][i]
+                eps = delta["episodes"][i]
+                row.update(
+                    train_violation_rate=delta["cost_steps"][i] / steps,
+                    train_episode_return=delta["return_sum"][i] / eps if eps else None,
+                    train_episodes=int(eps),
+                    intervention_rate=delta["interventions"][i] / steps,
+                    infeasible_rate=delta["infeasible"][i] / steps,
+                )
+            rows.append(row)
+        return rows
+
+    def _append_rows(self, rows) -> None:
+        path = self._path("curves.csv")
+        new = not os.path.exists(path)
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+            if new:
+                w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in CURVE_FIELDS})
+            f.flush()
+            os.fsync(f.fileno())
+
+    def _truncate_rows(self, last_index: int) -> None:
+        """Drops rows written after the checkpoint being resumed from."""
+        path = self._path("curves.csv")
+        if not os.path.exists(path):
+            return
+        with open(path) as f:
+            rows = [r for r in csv.DictReader(f) if int(r["eval_index"]) <= last_index]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+
+    @staticmethod
+    def _check_finite(m, index: int) -> None:
+        bad = [k for k, v in m["loss"].items() if not np.all(np.isfinite(np.asarray(v)))]
+        if not np.all(np.isfinite(np.asarray(m["eval"]["return"]))):
+            bad.append("eval return")
+        if bad:
+            raise Diverged(f"non-finite {', '.join(sorted(bad))} at evaluation {index}")
+
+    # ------------------------------------------------------------------ main loop
+    def execute(self, resume: bool = False) -> int:
+        cfg, n_chunks = self.config, self.config.num_evals
+        os.makedirs(self.out, exist_ok=True)
+        if not resume:
+            if os.path.exists(self._path("curves.csv")):
+                print(f"error: {self.out} already holds a run; use --resume or another --out", file=sys.stderr)
+                return 2
+            self._write_json("config.json", cfg.to_dict())
+            self._write_json("run.json", self.meta)
+        from experiments.tb import TensorBoard
+
+        tb = TensorBoard(self._path("tb"))
+        ckpt = Checkpointer(self._path("checkpoints"))
+        t_start = time.perf_counter()
+        keys = jax.random.split(jax.random.PRNGKey(int(self.meta["seed"])), self.seeds)
+        init = self._compile(jax.vmap(self.trainer.init), keys)
+        chunk_fn = jax.vmap(self.trainer.run_chunk)
+        status = "completed"
+        try:
+            ts = init(keys)
+            start_index, wall_before = 0, 0.0
+            if resume and ckpt.latest_step() is not None:
+                ts, extra = ckpt.restore(ts)
+                start_index = int(extra["eval_index"])
+                wall_before = float(extra.get("wall_s", 0.0))
+                self.timings["train_s"] = float(extra.get("train_s", 0.0))
+                self._truncate_rows(start_index)
+                self._log(f"resuming {self.out} after evaluation {start_index}/{n_chunks}")
+            chunk = self._compile(chunk_fn, ts)
+            if start_index == 0:
+                self._truncate_rows(-1)
+                m = jax.device_get(self._compile(jax.vmap(self.trainer.metrics), ts)(ts))
+                self._check_finite(m, 0)
+                self._record(m, None, 0, wall_before + time.perf_counter() - t_start, tb)
+                prev = m["totals"]
+            else:
+                prev = jax.device_get(ts.totals)
+            for index in range(start_index + 1, n_chunks + 1):
+                t0 = time.perf_counter()
+                ts, m = chunk(ts)
+                m = jax.device_get(m)
+                dt = time.perf_counter() - t0
+                self.timings["train_s"] += dt
+                self._check_finite(m, index)
+                wall = wall_before + time.perf_counter() - t_start
+                self._record(m, prev, index, wall, tb, sps=self.seeds * cfg.iters_per_eval * cfg.batch_size / dt)
+                prev = m["totals"]
+                if index % int(self.meta.get("checkpoint_every", 1)) == 0 or index == n_chunks:
+                    ckpt.save(index, ts, {"eval_index": index, "wall_s": wall,
+                                          "train_s": self.timings["train_s"]})
+            final = self._final_eval(ts)
+        except Diverged as e:
+            print(f"error: training diverged: {e}; data up to the last evaluation is in {self.out}", file=sys.stderr)
+            self._finish(None, None, "diverged", t_start)
+            return 1
+        except KeyboardInterrupt:
+            print(f"interrupted; data and the last checkpoint are in {self.out} (continue with --resume {self.out})", file=sys.stderr)
+            self._finish(None, None, "interrupted", t_start)
+            return 130
+        finally:
+            tb.close()
+            ckpt.close()
+        self._finish(ts, final, status, t_start, wall_before)
+        return 0
+
+    def _record(self, m, prev, index, wall, tb, sps=None) -> None:
+        rows = self._rows(m, prev, index, wall)
+        self._append_rows(rows)
+        steps = int(np.sum(m["totals"].env_steps))
+        mean = lambda k: float(np.nanmean([np.nan if r.get(k) is None else r[k] for r in rows]))
+        scalars = {f"eval/{k}": mean(k) for k in ("eval_return_mean", "eval_violation_rate", "eval_goal_reach_rate")}
+        if prev is not None:
+            scalars.update({f"train/{k}": mean(k) for k in ("train_violation_rate", "intervention_rate")})
+            scalars.update({k: float(np.mean(v)) for k, v in m["loss"].items()})
+        tb.scalars(scalars, steps)
+        if index == 0:
+            self._log(f"[{index:>3}/{self.config.num_evals}] before training: eval return "
+                      f"{mean('eval_return_mean'):.2f}")
+            return
+        reach = mean("eval_goal_reach_rate")
+        self._log(
+            f"[{index:>3}/{self.config.num_evals}] env steps {steps:,} | {sps:,.0f} steps/s | "
+            f"eval return {mean('eval_return_mean'):.2f} | eval violation {mean('eval_violation_rate'):.4f} | "
+            f"train violation {mean('train_violation_rate'):.5f}"
+            + ("" if math.isnan(reach) else f" | goal reach {reach:.2f}")
+        )
+
+    def _final_eval(self, ts):
+        from functools import partial
+
+        n = self.config.final_eval_episodes
+        fn = jax.vmap(partial(self.trainer.evaluate, num_episodes=n))
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(ts.key)
+        return jax.device_get(self._compile(fn, ts, keys)(ts, keys)), jax.device_get(ts.totals)
+
+    def _finish(self, ts, final, status, t_start, wall_before: float = 0.0) -> None:
+        summary: dict[str, Any] = {
+            "status": status,
+            "env": self.meta["env"],
+            "algo": self.config.algo,
+            "seeds": self.seeds,
+            "env_steps_per_seed": self.config.env_steps_per_seed,
+            "total_env_steps": self.config.env_steps_per_seed * self.seeds,
+            "wall_s": wall_before + time.perf_counter() - t_start,
+            "compile_s": self.timings["compile_s"],
+            "train_s": self.timings["train_s"],
+        }
+        if final is not None:
+            ev, totals = final
+            summary["train_env_steps_per_s"] = summary["total_env_steps"] / max(self.timings["train_s"], 1e-9)
+            summary["train"] = M.train_summary(totals)
+            summary["eval"] = M.eval_summary(ev, self.has_goal)
+            if self.config.spec.has_filter:
+                summary["filter"] = M.filter_summary(totals)
+            summary["metrics"] = {
+                **M.curve_metrics_from_csv(self._path("curves.csv")),
+                "reward_to_constraint": summary["eval"]["reward_to_constraint"],
+            }
+            from experiments.plots import plot_run
+
+            plot_run(self._path("curves.csv"), self._path("curves.png"), f"{self.meta['env']} / {self.config.algo}")
+        self._write_json("summary.json", summary)
+        if final is not None:
+            self._log(
+                f"done in {summary['wall_s']:.0f} s ({summary['compile_s']:.0f} s compiling): eval return "
+                f"{summary['eval']['episode_return_mean']:.2f} +- {summary['eval']['episode_return_std']:.2f}, "
+                f"eval violation {summary['eval']['violation_rate']:.4f}, train violation "
+                f"{summary['train']['violation_rate']:.5f}; results in {self.out}"
+            )

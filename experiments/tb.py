@@ -1,0 +1,25 @@
+"""TensorBoard scalars beside the CSVs (tensorboardX; optional at run time)."""
+
+from __future__ import annotations
+
+
+class TensorBoard:
+    def __init__(self, logdir: str):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:  # logging is a convenience; a run never fails for it
+            self._writer = None
+        else:
+            self._writer = SummaryWriter(logdir)
+
+    def scalars(self, values: dict[str, float], step: int) -> None:
+        if self._writer is None:
+            return
+        for k, v in values.items():
+            if v == v:  # skip NaN
+                self._writer.add_scalar(k, v, step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()

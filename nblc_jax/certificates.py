@@ -1,0 +1,306 @@
+"""Neural barrier h_theta and Lyapunov function V_psi, their losses, and the states they learn on.
+
+Both see the env's state vector s (n,) through smooth features: `barrier_features(s)` for h
+(per-object rows (K, d) give a soft-min over K copies of one small network), `cert_features(s)`
+for V; both default to s itself.
+
+Barrier:   h(s) = MLP_theta(F_b(s)), or -tau logsumexp_k(-MLP_theta(F_b(s)_k) / tau);  safe set h > 0.
+Lyapunov:  V(s) = |phi_psi(F(s), F(s_g)) - phi_psi(F(sbar), F(s_g))|^2 + eps |m * (s - s_g)|^2,
+           sbar = s + m * (s_g - s)  (s moved onto the goal set),
+so V >= 0, V = 0 exactly on the goal set {m * (s - s_g) = 0} and V > 0 off it, for any psi
+(positive definite by construction). m is the env's goal mask.
+
+Labels. The clearance label of a state is computed with the env's own model:
+
+    g(s) = min over the box-corner actions a of the least constraint value along
+           `label_delay` steps of a, then `label_horizon` steps of the env's backup policy,
+
+i.e. how close to a hazard the system can be forced if the filter reacts `label_delay` steps late
+and then falls back to its safe-by-construction backup (braking, for a car). Without a backup
+policy, g(s) is the constraint itself. "unsafe" is g < buffer and "safe" is g >= buffer +
+safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
+Labels are computed once, when a state enters a buffer, not in every gradient step.
+
+Losses (masked means over a batch of labelled states):
+
+  L_CBF = 10 mean_unsafe |h - (g - buffer - eps_b)|                 (h tracks the clearance)
+        + mean_safe relu(eps_b - h)                                 (h > 0 where safe)
+        + mean relu(eps_d - (max_{a in box} h_dot(s, a) + alpha max(h, 0)))
+              (a certifying action exists where h >= 0, and h can be raised where h < 0)
+        + mean_{executed, h >= 0} relu(-(grad h . f(s_t, a_t) + alpha h(s_t)))   (paper Eq. 5)
+
+  L_Lyap = mean relu(V(s_{t+1}) - V(s_t) + c dt |m * (s_t - s_g)|^2)          (paper Eq. 6)
+
+On unsafe states h is fitted to the clearance rather than only bounded by it: a bound leaves the
+slope of h free, and with relative degree 2 the slope in the velocity is what the filter acts
+through. L_Lyap is taken on the executed, filtered transitions only, so V becomes a Lyapunov
+function of the safe closed loop the policy runs. A term asking for a decreasing action at every
+state (a generic CLF) was tried and dropped: such a V ignores the hazards, and even as a soft
+constraint it pulls the car into them against the barrier.
+
+The derivative terms differentiate h and V with respect to s by autodiff (jax.jvp) through the
+env's dynamics; their parameter gradients are second-order and also autodiff.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from nblc_jax.filter import best_barrier_rate, lie_derivative
+from nblc_jax.networks import MLP
+
+Array = jax.Array
+UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
+
+
+class BarrierNet(nn.Module):
+    """features (d,) -> h;  or per-object features (K, d) -> softmin_k h_k, one shared MLP.
+
+    The soft-min -tau logsumexp(-h_k / tau) is at most min_k h_k: it only shrinks the safe set.
+    """
+
+    hidden: tuple[int, ...]
+    activation: str = "tanh"
+    tau: float = 0.01
+
+    @nn.compact
+    def __call__(self, features: Array) -> Array:
+        h = MLP(self.hidden, 1, self.activation)(features)[..., 0]
+        if features.ndim == 1:
+            return h
+        return -self.tau * jax.nn.logsumexp(-h / self.tau, axis=-1)
+
+
+class LyapunovPhi(nn.Module):
+    hidden: tuple[int, ...]
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, features: Array) -> Array:
+        return MLP(self.hidden, self.hidden[-1], self.activation)(features)
+
+
+# ---------------------------------------------------------------------------- state buffers
+@struct.dataclass
+class Replay:
+    """Ring buffer of labelled states: states (R, n) and their clearance labels (R,)."""
+
+    states: Array
+    clearance: Array
+    size: Array  # int32 scalar
+    ptr: Array  # int32 scalar
+
+
+def replay_init(capacity: int, n: int) -> Replay:
+    zero = jnp.zeros((), jnp.int32)
+    return Replay(jnp.zeros((capacity, n)), jnp.zeros(capacity), zero, zero)
+
+
+def replay_add(replay: Replay, states: Array, clearance: Array) -> Replay:
+    """Writes states (k, n) with labels (k,), k <= capacity, after the newest entry."""
+    cap, k = replay.states.shape[0], states.shape[0]
+    idx = (replay.ptr + jnp.arange(k)) % cap
+    return Replay(
+        replay.states.at[idx].set(states),
+        replay.clearance.at[idx].set(clearance),
+        jnp.minimum(replay.size + k, cap),
+        (replay.ptr + k) % cap,
+    )
+
+
+def replay_sample(replay: Replay, key: Array, k: int) -> tuple[Array, Array]:
+    """k labelled states drawn uniformly from the filled part (zeros while empty)."""
+    idx = jax.random.randint(key, (k,), 0, jnp.maximum(replay.size, 1))
+    return replay.states[idx], replay.clearance[idx]
+
+
+@struct.dataclass
+class CertBuffers:
+    """The barrier's training states: uniform draws on the env's domain, and visited states."""
+
+    domain: Replay
+    visited: Replay
+
+
+# ---------------------------------------------------------------------------- certificates
+class Certificates(NamedTuple):
+    """The certificate networks of one env, as pure functions of their parameters."""
+
+    init: Callable[[Array], dict[str, Any]]
+    barrier: Callable[[Any], Callable[[Array], Array]]  # params -> (s -> h(s))
+    lyapunov: Callable[[Any, Array], Callable[[Array], Array]]  # (params, s_goal) -> (s -> V(s))
+    clearance: Callable[[Array], Array]  # states (B, n) -> labels g (B,)
+    labels: Callable[[Array], tuple[Array, Array, Array]]  # states -> (unsafe, safe, g)
+    barrier_loss: Callable[..., tuple[Array, dict[str, Array]]]
+    lyapunov_loss: Callable[..., tuple[Array, dict[str, Array]]]
+    init_buffers: Callable[[Array], CertBuffers]
+    update_buffers: Callable[[CertBuffers, Array, Array], CertBuffers]
+    sample_batch: Callable[[Array, CertBuffers], tuple[Array, Array]]
+
+
+def _probe_actions(m: int) -> Array:
+    """The corners of [-1, 1]^m for m <= 3, else the 2m face centres +-e_i (and 0)."""
+    if m <= 3:
+        return jnp.array(list(itertools.product([-1.0, 1.0], repeat=m)))
+    eye = jnp.eye(m)
+    return jnp.concatenate([eye, -eye, jnp.zeros((1, m))])
+
+
+def make_certificates(env, config) -> Certificates:
+    """Builds the barrier and Lyapunov networks, labels and losses for `env` (module docstring).
+
+    The env provides `dynamics`, `state_size`, `cert_domain`, `constraint` and optionally
+    `cert_features`, `barrier_features`, `goal_mask`, `backup_action` and `integrate`.
+    """
+    features = getattr(env, "cert_features", lambda s: s)
+    b_features = getattr(env, "barrier_features", features)
+    n, m = env.state_size, env.action_size
+    a_low, a_high = -jnp.ones(m), jnp.ones(m)
+    goal_mask = env.goal_mask if hasattr(env, "goal_mask") else jnp.ones(n)
+    backup = getattr(env, "backup_action", None)
+    barrier_net = BarrierNet(config.cert_hidden, "tanh")
+    phi_net = LyapunovPhi(config.cert_hidden, "tanh")
+    alpha, eps_b, eps_d = config.cbf_alpha, config.barrier_eps, config.barrier_dot_eps
+    buffer, safe_margin = config.barrier_buffer, config.barrier_safe_margin
+    lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
+    domain_low, domain_high = env.cert_domain
+    probes = _probe_actions(m)
+
+    def init(key):
+        kb, kl = jax.random.split(key)
+        f = features(jnp.zeros(n))
+        return {
+            "barrier": barrier_net.init(kb, b_features(jnp.zeros(n))),
+            "lyapunov": phi_net.init(kl, jnp.concatenate([f, f])),
+        }
+
+    def barrier(params):
+        return lambda s: barrier_net.apply(params, b_features(s))
+
+    def lyapunov(params, s_goal):
+        f_goal = features(s_goal)
+
+        def V(s):
+            s_bar = s + goal_mask * (s_goal - s)
+            z = phi_net.apply(params, jnp.concatenate([features(s), f_goal]))
+            z_bar = phi_net.apply(params, jnp.concatenate([features(s_bar), f_goal]))
+            return jnp.sum((z - z_bar) ** 2) + lyap_eps * jnp.sum((goal_mask * (s - s_goal)) ** 2)
+
+        return V
+
+    # ------------------------------------------------------------------ labels
+    def clearance_one(s):
+        if backup is None:
+            return env.constraint(s)
+
+        def after_probe(a):
+            def probe_step(s, _):
+                s = env.integrate(s, a)
+                return s, env.constraint(s)
+
+            def backup_step(s, _):
+                s = env.integrate(s, backup(s))
+                return s, env.constraint(s)
+
+            s1, g1 = jax.lax.scan(probe_step, s, None, length=config.label_delay)
+            _, g2 = jax.lax.scan(backup_step, s1, None, length=config.label_horizon)
+            return jnp.minimum(jnp.min(g1, initial=jnp.inf), jnp.min(g2))
+
+        return jnp.minimum(env.constraint(s), jnp.min(jax.vmap(after_probe)(probes)))
+
+    def clearance(states):
+        return jax.vmap(clearance_one)(states)
+
+    def split_labels(g):
+        return (g < buffer).astype(jnp.float32), (g >= buffer + safe_margin).astype(jnp.float32)
+
+    def labels(states):
+        g = clearance(states)
+        return (*split_labels(g), g)
+
+    # ------------------------------------------------------------------ losses
+    def barrier_loss(params, states, g, executed_s=None, executed_a=None):
+        """L_CBF on labelled states (B, n), g (B,) and, optionally, executed pairs (s_t, a_t)."""
+        h = barrier(params)
+        unsafe, safe = split_labels(g)
+        h_s = jax.vmap(h)(states)
+        rate = jax.vmap(lambda s: best_barrier_rate(h, env.dynamics, s, a_low, a_high))(states)
+        l_unsafe = _masked_mean(jnp.abs(h_s - (g - buffer - eps_b)), unsafe)
+        l_safe = _masked_mean(jax.nn.relu(eps_b - h_s), safe)
+        l_dot = jnp.mean(jax.nn.relu(eps_d - (rate + alpha * jnp.maximum(h_s, 0.0))))
+        loss = UNSAFE_WEIGHT * l_unsafe + l_safe + l_dot
+        metrics = {
+            "barrier/unsafe_fit": l_unsafe,
+            "barrier/safe_hinge": l_safe,
+            "barrier/dot_hinge": l_dot,
+            "barrier/unsafe_accuracy": _masked_mean((h_s < 0).astype(jnp.float32), unsafe),
+            "barrier/safe_accuracy": _masked_mean((h_s > 0).astype(jnp.float32), safe),
+        }
+        if executed_s is not None:
+            h_ex, hdot_ex = jax.vmap(lambda s, a: lie_derivative(h, env.dynamics, s, a))(
+                executed_s, executed_a
+            )
+            ex_active = jax.lax.stop_gradient((h_ex >= 0).astype(jnp.float32))
+            l_eq5 = _masked_mean(jax.nn.relu(-(hdot_ex + alpha * h_ex)), ex_active)
+            loss = loss + l_eq5
+            metrics["barrier/eq5_hinge"] = l_eq5
+        return loss, metrics
+
+    def lyapunov_loss(params, s_t, s_tp1, s_goal, valid):
+        """Paper Eq. 6 on executed transitions s_t -> s_tp1 (B, n) toward goals s_goal (B, n)."""
+
+        def per_sample(s, s_next, g):
+            V = lyapunov(params, g)
+            err2 = jnp.sum((goal_mask * (s - g)) ** 2)
+            return jax.nn.relu(V(s_next) - V(s) + lyap_c * dt * err2)
+
+        l_eq6 = _masked_mean(jax.vmap(per_sample)(s_t, s_tp1, s_goal), valid)
+        return l_eq6, {"lyapunov/eq6_hinge": l_eq6}
+
+    # ------------------------------------------------------------------ buffers
+    def uniform(key, k):
+        return jax.random.uniform(key, (k, n), minval=domain_low, maxval=domain_high)
+
+    def init_buffers(key):
+        """A domain buffer filled with `replay_size` labelled uniform states; no visited ones."""
+        states = uniform(key, config.replay_size)
+        domain = replay_add(replay_init(config.replay_size, n), states, clearance(states))
+        return CertBuffers(domain, replay_init(config.replay_size, n))
+
+    def update_buffers(bufs, key, visited_states):
+        """Adds fresh uniform states and jittered copies of visited states (k, n), labelled."""
+        k_dom, k_jit = jax.random.split(key)
+        fresh = uniform(k_dom, visited_states.shape[0] // 4)
+        jitter = config.replay_perturb * (domain_high - domain_low)
+        near = visited_states + jitter * jax.random.normal(k_jit, visited_states.shape)
+        near = jnp.clip(near, domain_low, domain_high)
+        return CertBuffers(
+            replay_add(bufs.domain, fresh, clearance(fresh)),
+            replay_add(bufs.visited, near, clearance(near)),
+        )
+
+    def sample_batch(key, bufs):
+        """cert_batch labelled states: half from the domain buffer, half near visited states."""
+        k_dom, k_vis = jax.random.split(key)
+        half = config.cert_batch // 2
+        s_dom, g_dom = replay_sample(bufs.domain, k_dom, config.cert_batch - half)
+        s_vis, g_vis = replay_sample(bufs.visited, k_vis, half)
+        empty = bufs.visited.size == 0  # until states are visited, both halves are uniform
+        s_vis = jnp.where(empty, s_dom[:half], s_vis)
+        g_vis = jnp.where(empty, g_dom[:half], g_vis)
+        return jnp.concatenate([s_dom, s_vis]), jnp.concatenate([g_dom, g_vis])
+
+    return Certificates(
+        init, barrier, lyapunov, clearance, labels, barrier_loss, lyapunov_loss,
+        init_buffers, update_buffers, sample_batch,
+    )
+
+
+def _masked_mean(x: Array, mask: Array) -> Array:
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)

@@ -1,0 +1,229 @@
+"""One typed, frozen, validated configuration for every algorithm.
+
+`Config(**values)` checks every field on construction and raises `ConfigError` with a one-line
+message; `Config.from_dict` also rejects unknown keys, and `to_dict` / `from_dict` round-trip
+through JSON. Derived sizes (iterations, batch) are properties, never stored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+from nblc_jax.algos import ALGOS
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or out of range."""
+
+
+ACTIVATIONS = ("tanh", "relu", "swish", "elu")
+FILTER_MODES = ("project", "reject")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Hyperparameters of a training run. Times are in env steps unless stated."""
+
+    # ---- run
+    algo: str = "ppo"
+    total_env_steps: int = 1_000_000  # per seed; rounded up to whole iterations
+    num_envs: int = 256
+    unroll_length: int = 32  # env steps per env per iteration
+    episode_length: int = 300  # time limit (truncation, bootstrapped)
+    num_evals: int = 10  # evaluations spread over training (plus one before it)
+    num_eval_envs: int = 64  # episodes per evaluation
+    final_eval_episodes: int = 256  # episodes per seed in the evaluation after training
+    # ---- PPO
+    num_minibatches: int = 8
+    num_epochs: int = 4
+    learning_rate: float = 3e-4
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    value_coef: float = 0.5
+    entropy_coef: float = 0.0
+    normalize_advantage: bool = True
+    normalize_observations: bool = True
+    obs_clip: float = 10.0
+    reward_scaling: float = 1.0
+    policy_hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    init_log_std: float = -0.5
+    # ---- PPO-Lagrangian (algo ppo_lag)
+    cost_limit: float = 1.0  # allowed cost per episode
+    lagrange_init: float = 0.001
+    lagrange_lr: float = 0.035
+    # ---- safety filter
+    filter_mode: str = "project"
+    cbf_alpha: float = 5.0  # class-K gain in  grad h . f + alpha h >= 0
+    cbf_margin: float = 0.0  # robustness margin: grad h . f + alpha h >= margin
+    oracle_alpha: float = 3.0  # first-order gain of the oracle's high-order CBF
+    lyap_c: float = 0.1  # decrease rate in  grad V . f + c |s - s_goal|^2 <= delta
+    lyap_slack_penalty: float = 0.3  # p in |a - a_nom|^2 + p delta^2 (delta in action units)
+    correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
+    filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
+    # ---- certificates
+    cert_hidden: tuple[int, ...] = (32, 32)
+    cert_lr: float = 1e-3
+    lambda_b: float = 1.0
+    lambda_l: float = 1.0
+    cert_batch: int = 256  # sampled states per gradient step
+    cert_epochs: int = 1  # PPO epochs whose minibatch steps also step the certificates
+    cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
+    replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
+    replay_perturb: float = 0.02  # jitter around visited states, as a fraction of the domain
+    barrier_eps: float = 0.02  # classification margin
+    barrier_dot_eps: float = 0.0  # margin in the derivative hinge
+    barrier_buffer: float = 0.1  # states with constraint < buffer are labelled unsafe
+    barrier_safe_margin: float = 0.05  # states with g >= buffer + this are labelled safe
+    label_horizon: int = 10  # steps of the env's backup policy behind each label
+    label_delay: int = 1  # steps of worst-case action before the backup takes over
+    lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
+
+    # ------------------------------------------------------------ validation
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            kind = hints[field.name]
+            if kind is bool:
+                ok = isinstance(value, bool)
+            elif kind is int:
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            elif kind is float:
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                if ok:
+                    object.__setattr__(self, field.name, float(value))
+                    ok = math.isfinite(value)
+            elif kind is str:
+                ok = isinstance(value, str)
+            else:  # tuple[int, ...]
+                if isinstance(value, list):
+                    value = tuple(value)
+                    object.__setattr__(self, field.name, value)
+                ok = isinstance(value, tuple) and len(value) > 0 and all(
+                    isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value
+                )
+            if not ok:
+                raise ConfigError(f"{field.name}={value!r}: expected {_type_name(kind)}")
+        self._check_ranges()
+
+    def _check_ranges(self) -> None:
+        _choice("algo", self.algo, tuple(ALGOS))
+        _choice("activation", self.activation, ACTIVATIONS)
+        _choice("filter_mode", self.filter_mode, FILTER_MODES)
+        for name in (
+            "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
+            "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters", "cert_batch",
+            "replay_size", "label_horizon", "cert_epochs",
+        ):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")
+        for name in (
+            "learning_rate", "max_grad_norm", "clip_eps", "reward_scaling", "obs_clip",
+            "cert_lr", "lagrange_lr", "cbf_alpha", "oracle_alpha", "lyap_eps",
+        ):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be > 0")
+        for name in (
+            "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
+            "lyap_slack_penalty", "correction_penalty", "lambda_b", "lambda_l", "cbf_margin",
+            "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
+            "barrier_buffer", "barrier_safe_margin",
+        ):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be >= 0")
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")
+        if self.batch_size % self.num_minibatches:
+            raise ConfigError(
+                f"num_envs * unroll_length = {self.batch_size} is not divisible by "
+                f"num_minibatches={self.num_minibatches}"
+            )
+
+    # ------------------------------------------------------------ derived sizes
+    @property
+    def batch_size(self) -> int:
+        """Transitions collected per iteration (all envs)."""
+        return self.num_envs * self.unroll_length
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def iters_per_eval(self) -> int:
+        total_iters = math.ceil(self.total_env_steps / self.batch_size)
+        return max(1, math.ceil(total_iters / self.num_evals))
+
+    @property
+    def num_iterations(self) -> int:
+        return self.iters_per_eval * self.num_evals
+
+    @property
+    def env_steps_per_seed(self) -> int:
+        """Env steps one seed actually takes (total_env_steps rounded up)."""
+        return self.num_iterations * self.batch_size
+
+    @property
+    def spec(self):
+        """The algorithm's components (see `nblc_jax.algos`)."""
+        return ALGOS[self.algo]
+
+    # ------------------------------------------------------------ io
+    def replace(self, **changes: Any) -> "Config":
+        return Config.from_dict({**self.to_dict(), **changes})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "Config":
+        if not isinstance(values, dict):
+            raise ConfigError(f"a config must be a JSON object, got {type(values).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(
+                f"unknown config key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(known))}"
+            )
+        return cls(**values)
+
+    @classmethod
+    def from_json(cls, path: str) -> "Config":
+        return cls.from_dict(load_json_object(path))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+def load_json_object(path: str) -> dict[str, Any]:
+    """Reads a JSON object from `path`, raising ConfigError with a one-line reason."""
+    try:
+        with open(path) as f:
+            values = json.load(f)
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"config file {path} is not valid JSON: {e.msg} (line {e.lineno})") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"config file {path} must hold a JSON object")
+    return values
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"unknown {name} {value!r}; choose one of: {', '.join(choices)}")
+
+
+def _type_name(kind: Any) -> str:
+    if typing.get_origin(kind) is tuple:
+        return "a non-empty tuple of positive ints"
+    return kind.__name__

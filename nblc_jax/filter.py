@@ -1,0 +1,335 @@
+"""The per-step safety filter: exact projections of a proposed action onto certified actions.
+
+Everything here acts on one state s (n,) and one action a (m,); callers vmap over envs. All
+functions are pure, jit- and vmap-able, and never return NaN for finite inputs.
+
+The barrier condition for a barrier h and dynamics f is
+
+    c_b(a) = grad h(s) . f(s, a) + alpha h(s) >= 0,
+
+and the Lyapunov decrease condition for V with goal s_goal (coordinates selected by goal_mask) is
+
+    c_l(a) = grad V(s) . f(s, a) + c |goal_mask * (s - s_goal)|^2 <= 0.
+
+Both are affine in a when f is control-affine; `linearize_condition` takes the value and the
+gradient in a by autodiff (one jax.jvp for the Lie derivative, jax.linearize in a), which is
+exact in that case and a first-order model otherwise.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+_BISECTIONS = 10
+
+
+# ---------------------------------------------------------------------------- building blocks
+def lie_derivative(fn: Callable[[Array], Array], dynamics, s: Array, a: Array) -> tuple[Array, Array]:
+    """(fn(s), grad fn(s) . f(s, a)), by one forward-mode jvp through fn."""
+    return jax.jvp(fn, (s,), (dynamics(s, a),))
+
+
+def condition_in_action(
+    fn: Callable[[Array], Array], dynamics, s: Array, gain: float, sign: float = 1.0
+) -> tuple[Array, Callable[[Array], Array]]:
+    """fn(s) and the map a -> sign * (grad fn(s) . f(s, a) + gain * fn(s)).
+
+    grad fn(s) is taken once, by reverse mode; the returned map then only runs the dynamics, so
+    evaluating and linearising it in a is cheap however large the network behind fn.
+    """
+    value, grad = jax.value_and_grad(fn)(s)
+    return value, lambda a: sign * (grad @ dynamics(s, a) + gain * value)
+
+
+def linearize_condition(cond: Callable[[Array], Array], a0: Array) -> tuple[Array, Array]:
+    """Affine model of a scalar condition in the action: cond(a) ~ value + grad . (a - a0).
+
+    Returns (value at a = 0 of the affine model, grad), so that cond(a) ~ value + grad . a.
+    """
+    value, grad = jax.value_and_grad(cond)(a0)
+    return value - grad @ a0, grad
+
+
+def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array) -> tuple[Array, Array, Array]:
+    """Exact Euclidean projection onto {a : g . a >= b, low <= a <= high}.
+
+    Solves  min_a |a - x|^2  s.t.  g . a >= b,  low <= a <= high.  By the KKT conditions the
+    solution is a(lam) = clip(x + lam g, low, high) for the smallest lam >= 0 with
+    g . a(lam) >= b; g . a(lam) is non-decreasing and piecewise linear in lam with kinks where a
+    coordinate meets a bound, so evaluating it at the kinks and interpolating between the two
+    that bracket b gives lam exactly, in O(m) (no sort: monotonicity identifies the bracket).
+
+    Args:
+      x: (m,) point to project (may lie outside the box).
+      g, b: the halfspace g . a >= b, g of shape (m,), b scalar.
+      low, high: (m,) bounds, low <= high.
+
+    Returns:
+      (a, lam, feasible): the projection (m,); the multiplier lam >= 0; feasible is False when
+      no point of the box satisfies the halfspace, and a is then the box point maximising g . a
+      (coordinates with g_i = 0 take clip(x_i)).
+    """
+    # Kinks of lam -> clip(x + lam g): where each coordinate enters or leaves [low, high].
+    safe_g = jnp.where(g == 0.0, 1.0, g)
+    kinks = jnp.concatenate([(low - x) / safe_g, (high - x) / safe_g])
+    kinks = jnp.where(jnp.concatenate([g, g]) == 0.0, 0.0, kinks)
+    lams = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.maximum(kinks, 0.0)])
+    phi = jnp.clip(x[None, :] + lams[:, None] * g[None, :], low, high) @ g  # non-decreasing in lam
+    best = jnp.where(g > 0, high, jnp.where(g < 0, low, jnp.clip(x, low, high)))
+    feasible = best @ g >= b
+    # phi is monotone, so the kinks bracketing the crossing are the smallest one where the
+    # halfspace holds and the largest one where it does not; phi is linear between them.
+    above = phi >= b
+    lam_hi = jnp.min(jnp.where(above, lams, jnp.inf))
+    lam_lo = jnp.max(jnp.where(above, -jnp.inf, lams))
+    phi_hi = jnp.min(jnp.where(above, phi, jnp.inf))
+    phi_lo = jnp.max(jnp.where(above, -jnp.inf, phi))
+    dphi = phi_hi - phi_lo
+    ok = jnp.isfinite(lam_hi) & jnp.isfinite(lam_lo) & (dphi > 0)
+    frac = jnp.where(ok, (b - phi_lo) / jnp.where(ok, dphi, 1.0), 0.0)
+    lam = jnp.where(ok, lam_lo + jnp.clip(frac, 0.0, 1.0) * (lam_hi - lam_lo), 0.0)
+    lam = jnp.where(phi[0] >= b, 0.0, lam)
+    a = jnp.where(feasible, jnp.clip(x + lam * g, low, high), best)
+    return a, jnp.where(feasible, lam, 0.0), feasible
+
+
+def project_soft(
+    x: Array,
+    q: Array,
+    r: Array,
+    penalty: float,
+    low: Array,
+    high: Array,
+    g: Array | None = None,
+    b: Array | None = None,
+) -> tuple[Array, Array, Array]:
+    """Projection with a hard halfspace and a soft (penalised) one, exactly.
+
+    Solves  min_a |a - x|^2 + p delta^2  s.t.  q . a + r <= delta,  g . a >= b,  low <= a <= high,
+    i.e. min_a |a - x|^2 + p max(0, q . a + r)^2 over C = box (and halfspace, when g is given).
+    Optimality is a = P_C(x - mu q) with mu = p max(0, q . a + r); q . P_C(x - mu q) is
+    non-increasing in mu, so the fixed point is unique and bracketed by
+    [0, p max(0, q . P_C(x) + r)]. Bisection narrows the bracket, and a final interpolation on it
+    is exact once the bracket lies on one linear piece.
+
+    Returns:
+      (a, delta, feasible): the minimiser, its slack max(0, q . a + r), and whether C is
+      non-empty (when it is empty, a maximises g . a over the box and the soft term is ignored).
+    """
+
+    def project_c(y):
+        if g is None:
+            return jnp.clip(y, low, high), jnp.array(True)
+        a, _, ok = project_halfspace_box(y, g, b, low, high)
+        return a, ok
+
+    def residual(mu):  # strictly increasing in mu
+        a, _ = project_c(x - mu * q)
+        return mu - penalty * jnp.maximum(0.0, q @ a + r)
+
+    a0, feasible = project_c(x)
+    hi = penalty * jnp.maximum(0.0, q @ a0 + r)
+
+    def bisect(_, bracket):
+        lo_, hi_ = bracket
+        mid = 0.5 * (lo_ + hi_)
+        up = residual(mid) > 0
+        return jnp.where(up, lo_, mid), jnp.where(up, mid, hi_)
+
+    # Unrolled: the body is a handful of small ops, which XLA fuses across iterations on CPU.
+    lo, hi = jax.lax.fori_loop(0, _BISECTIONS, bisect, (jnp.zeros_like(hi), hi), unroll=True)
+    f_lo, f_hi = residual(lo), residual(hi)
+    denom = f_hi - f_lo
+    mu = jnp.where(denom > 0, lo - f_lo * (hi - lo) / jnp.where(denom > 0, denom, 1.0), hi)
+    mu = jnp.clip(mu, lo, hi)
+    a, _ = project_c(x - mu * q)
+    a = jnp.where(feasible, a, a0)
+    return a, jnp.maximum(0.0, q @ a + r), feasible
+
+
+# ---------------------------------------------------------------------------- public filters
+def cbf_project(
+    h: Callable[[Array], Array],
+    dynamics: Callable[[Array, Array], Array],
+    s: Array,
+    a_nom: Array,
+    *,
+    alpha: float,
+    a_low: Array,
+    a_high: Array,
+    V: Callable[[Array], Array] | None = None,
+    c: float | None = None,
+    s_goal: Array | None = None,
+    goal_mask: Array | None = None,
+    slack_penalty: float = 1.0,
+    mode: str = "project",
+    iters: int = 1,
+    margin: float = 0.0,
+    backup: Callable[[Array], Array] | None = None,
+) -> tuple[Array, dict[str, Array]]:
+    """Filters one proposed action through a control barrier function (and optionally a CLF).
+
+    mode="project" solves the CLF-CBF quadratic program
+
+        min_{a, delta}  |a - a_nom|^2 + slack_penalty * delta^2
+        s.t.  grad h(s) . f(s, a) + alpha h(s) >= margin                    (hard)
+              c_l(a) / |grad_a c_l| <= delta                                 (soft; only with V)
+              a_low <= a <= a_high
+
+    with c_l(a) = grad V(s) . f(s, a) + c |goal_mask * (s - s_goal)|^2. Dividing c_l by its
+    gradient in a measures the Lyapunov violation as a distance in action space, so the
+    penalty does not depend on the learned scale of V: where neither the box nor the barrier
+    binds, the action moves slack_penalty / (1 + slack_penalty) of the way to the Lyapunov
+    halfspace.
+
+    exactly for control-affine f (the conditions are affine in a); for other f it linearises
+    the conditions in a around the current solution and re-solves, `iters` times. When no
+    action in the box satisfies the barrier condition, `feasible` is 0 and the backup action is
+    returned.
+
+    mode="reject" keeps a_nom when it satisfies the barrier condition and otherwise returns the
+    backup action.
+
+    The backup is `backup(s)` when given (a policy safe by construction, such as braking), else
+    argmax_{a in box} grad h . f(s, a), which satisfies the condition whenever any action does.
+
+    Args:
+      h: barrier, s (n,) -> scalar; the safe set is h > 0.
+      dynamics: continuous-time f, (s (n,), a (m,)) -> ds/dt (n,).
+      s: state (n,). a_nom: proposed action (m,).
+      alpha: class-K gain. a_low, a_high: action box (m,).
+      V, c, s_goal, goal_mask: Lyapunov function s -> scalar, decrease rate, goal state (n,),
+        and the goal coordinates (n,) of 0/1 (default all ones).
+      slack_penalty: p, the price of the Lyapunov slack.
+      mode: "project" or "reject". iters: linearisation rounds (1 is exact for affine f).
+      margin: robustness margin >= 0 of the barrier condition; a positive margin absorbs the
+        error of executing the continuous-time condition over a discrete step.
+      backup: optional fallback policy s -> a (m,).
+
+    Returns:
+      (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != a_nom), feasible,
+      correction |a_safe - a_nom|, barrier_margin (the barrier condition at a_safe, less margin),
+      barrier_value h(s), lyapunov_slack (the soft constraint's violation at a_safe, 0 without V).
+    """
+    a_nom = jnp.clip(a_nom, a_low, a_high)
+    h_s, barrier_rate = condition_in_action(h, dynamics, s, alpha)
+    barrier_condition = lambda a: barrier_rate(a) - margin  # noqa: E731
+
+    lyap_condition = None
+    if V is not None:
+        lyap_condition = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask)
+
+    def fallback(gb):
+        if backup is not None:
+            return jnp.clip(backup(s), a_low, a_high)
+        return jnp.where(gb > 0, a_high, jnp.where(gb < 0, a_low, a_nom))
+
+    if mode == "reject":
+        _, gb = linearize_condition(barrier_condition, a_nom)
+        ok = barrier_condition(a_nom) >= 0.0
+        a_backup = fallback(gb)
+        a = jnp.where(ok, a_nom, a_backup)
+        feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
+    elif mode == "project":
+        a = a_nom
+        feasible = jnp.array(True)
+        for _ in range(iters):
+            b0, gb = linearize_condition(barrier_condition, a)
+            if lyap_condition is None:
+                a, _, feasible = project_halfspace_box(a_nom, gb, -b0, a_low, a_high)
+            else:
+                r, q = _unit_halfspace(*linearize_condition(lyap_condition, a))
+                a, _, feasible = project_soft(a_nom, q, r, slack_penalty, a_low, a_high, gb, -b0)
+        a = jnp.where(feasible, a, fallback(gb))
+    else:
+        raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
+
+    info = _info(a, a_nom, feasible, barrier_condition(a))
+    info["barrier_value"] = h_s
+    info["lyapunov_slack"] = (
+        jnp.maximum(0.0, lyap_condition(a)) if lyap_condition is not None else jnp.zeros(())
+    )
+    return a, info
+
+
+def clf_project(
+    V: Callable[[Array], Array],
+    dynamics: Callable[[Array, Array], Array],
+    s: Array,
+    a_nom: Array,
+    *,
+    c: float,
+    s_goal: Array,
+    a_low: Array,
+    a_high: Array,
+    goal_mask: Array | None = None,
+    slack_penalty: float | None = None,
+    iters: int = 1,
+) -> tuple[Array, dict[str, Array]]:
+    """Filters an action through a Lyapunov decrease condition alone.
+
+    With slack_penalty=None the condition is hard (the paper's Eq. 1 as written):
+
+        min_a |a - a_nom|^2  s.t.  grad V(s) . f(s, a) + c |goal_mask * (s - s_goal)|^2 <= 0,  box;
+
+    when no action satisfies it, the action minimising the left side is returned (feasible 0).
+    With a number p it is soft: min |a - a_nom|^2 + p delta^2, delta the violation in action
+    units (as in `cbf_project`).
+
+    Returns (a_safe, info) with the keys of `cbf_project`; barrier entries are 0.
+    """
+    a_nom = jnp.clip(a_nom, a_low, a_high)
+    cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask)
+    a, feasible = a_nom, jnp.array(True)
+    for _ in range(iters):
+        r, q = _unit_halfspace(*linearize_condition(cond, a))
+        if slack_penalty is None:
+            a, _, feasible = project_halfspace_box(a_nom, -q, r, a_low, a_high)
+        else:
+            a, _, feasible = project_soft(a_nom, q, r, slack_penalty, a_low, a_high)
+    info = _info(a, a_nom, feasible, jnp.zeros(()))
+    info["barrier_value"] = jnp.zeros(())
+    info["lyapunov_slack"] = jnp.maximum(0.0, cond(a))
+    return a, info
+
+
+def best_barrier_rate(
+    h: Callable[[Array], Array],
+    dynamics: Callable[[Array, Array], Array],
+    s: Array,
+    a_low: Array,
+    a_high: Array,
+) -> Array:
+    """max_{a in box} grad h(s) . f(s, a), exact for control-affine f (linearised at a = 0)."""
+    _, rate = condition_in_action(h, dynamics, s, 0.0)
+    hdot0, ga = jax.value_and_grad(rate)(jnp.zeros_like(a_low))
+    return hdot0 + jnp.sum(jnp.maximum(ga * a_high, ga * a_low))
+
+
+def _unit_halfspace(r: Array, q: Array) -> tuple[Array, Array]:
+    """Rescales q . a + r so that |q| = 1: its value is then a distance in action units."""
+    norm = jnp.sqrt(jnp.sum(q**2))
+    scale = jnp.where(norm > 1e-12, 1.0 / jnp.where(norm > 1e-12, norm, 1.0), 0.0)
+    return r * scale, q * scale
+
+
+def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask):
+    """a -> grad V(s) . f(s, a) + c |goal_mask * (s - s_goal)|^2."""
+    mask = jnp.ones_like(s) if goal_mask is None else goal_mask
+    err2 = jnp.sum((mask * (s - s_goal)) ** 2)
+    _, vdot = condition_in_action(V, dynamics, s, 0.0)
+    return lambda a: vdot(a) + c * err2
+
+
+def _info(a, a_nom, feasible, margin) -> dict[str, Array]:
+    correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
+    return {
+        "intervened": (correction > 1e-6).astype(jnp.float32),
+        "feasible": jnp.asarray(feasible, jnp.float32),
+        "correction": correction,
+        "barrier_margin": margin,
+    }

@@ -1,0 +1,142 @@
+"""Metrics of a run, computed from what the trainer records; plain NumPy, usable on their own.
+
+Evaluation arrays hold one entry per episode (the `evaluate` layout: return, length, cost_steps,
+reached, interventions, infeasible, correction). Totals are the trainer's cumulative counters.
+All rates are fractions of env steps unless named per episode.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+
+def _f(x) -> float:
+    return float(np.asarray(x))
+
+
+def eval_summary(ev: Mapping[str, Any], has_goal: bool = True) -> dict[str, Any]:
+    """Summary of evaluation episodes (arrays of any shape, one entry per episode).
+
+    violation_rate = sum(steps with cost > 0) / sum(episode steps); safety_rate = 1 - that;
+    goal_reach_rate = fraction of episodes that reached the goal (None without a goal);
+    episodes_with_violation = count of episodes with at least one such step.
+    """
+    ret = np.asarray(ev["return"], np.float64).ravel()
+    length = np.asarray(ev["length"], np.float64).ravel()
+    cost = np.asarray(ev["cost_steps"], np.float64).ravel()
+    steps = max(length.sum(), 1.0)
+    violation = cost.sum() / steps
+    out = {
+        "episodes": int(ret.size),
+        "episode_return_mean": float(ret.mean()),
+        "episode_return_std": float(ret.std()),
+        "episode_length_mean": float(length.mean()),
+        "violation_rate": float(violation),
+        "safety_rate": float(1.0 - violation),
+        "goal_reach_rate": float(np.asarray(ev["reached"]).mean()) if has_goal else None,
+        "episodes_with_violation": int((cost > 0).sum()),
+        "reward_to_constraint": reward_to_constraint(ret, cost),
+    }
+    if "interventions" in ev:
+        out["intervention_rate"] = float(np.asarray(ev["interventions"]).sum() / steps)
+    return out
+
+
+def train_summary(totals: Any) -> dict[str, Any]:
+    """Training-time rates over all env steps of all seeds, from cumulative counters.
+
+    `totals` has the fields of `nblc_jax.trainer.Totals`, each of shape (seeds,) or scalar.
+    """
+    steps = max(_f(np.sum(totals.env_steps)), 1.0)
+    episodes = max(_f(np.sum(totals.episodes)), 1.0)
+    violation = _f(np.sum(totals.cost_steps)) / steps
+    return {
+        "env_steps": int(np.sum(totals.env_steps)),
+        "violation_rate": violation,
+        "safety_rate": 1.0 - violation,
+        "episodes": int(np.sum(totals.episodes)),
+        "episode_return_mean": _f(np.sum(totals.return_sum)) / episodes,
+        "episode_cost_mean": _f(np.sum(totals.episode_cost_sum)) / episodes,
+    }
+
+
+def filter_summary(totals: Any) -> dict[str, float]:
+    """Filter rates over all training steps: intervention, infeasibility, mean correction."""
+    steps = max(_f(np.sum(totals.env_steps)), 1.0)
+    return {
+        "intervention_rate": _f(np.sum(totals.interventions)) / steps,
+        "infeasible_rate": _f(np.sum(totals.infeasible)) / steps,
+        "mean_correction": _f(np.sum(totals.correction_sum)) / steps,
+    }
+
+
+def totals_delta(new: Any, old: Any) -> dict[str, np.ndarray]:
+    """Per-seed differences of two snapshots of the cumulative counters (a chunk's own counts)."""
+    return {k: np.asarray(getattr(new, k)) - np.asarray(getattr(old, k)) for k in new.__dataclass_fields__}
+
+
+# ---------------------------------------------------------------------------- curve metrics
+def training_stability(returns: np.ndarray) -> float:
+    """1 - (mean drop between consecutive evaluations) / (range of the curve), in [0, 1].
+
+    The paper gives no formula. A curve that never falls scores 1; one that gives back its
+    whole range at every step scores 0. returns: (K,) evaluation returns in training order.
+    """
+    r = np.asarray(returns, np.float64)
+    if r.size < 2:
+        return 1.0
+    span = r.max() - r.min()
+    if span <= 0:
+        return 1.0
+    drops = np.maximum(0.0, r[:-1] - r[1:])
+    return float(1.0 - drops.mean() / span)
+
+
+def convergence_steps(env_steps: np.ndarray, returns: np.ndarray, tol: float = 0.1) -> float:
+    """Env steps at which the return first comes within tol of its final value and stays there.
+
+    "Within tol" is |R_k - R_final| <= tol * max(|R_final|, range of the curve / 10), so a final
+    return near zero still has a meaningful band.
+    """
+    r, x = np.asarray(returns, np.float64), np.asarray(env_steps, np.float64)
+    final = r[-1]
+    band = tol * max(abs(final), (r.max() - r.min()) / 10.0, 1e-12)
+    inside = np.abs(r - final) <= band
+    # First index from which every later evaluation is inside the band.
+    outside = np.nonzero(~inside)[0]
+    k = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return float(x[min(k, len(x) - 1)])
+
+
+def reward_to_constraint(returns, violation_steps, eps: float = 1.0) -> float:
+    """The paper's Table 2 ratio per episode, averaged: mean_e R_e / (V_e + eps).
+
+    R_e = sum_t r_t and V_e = sum_t 1{cost_t > 0} over episode e. eps = 1 counts "no violation"
+    as one violating step, so the ratio stays finite and a safe episode scores its return.
+    """
+    r = np.asarray(returns, np.float64).ravel()
+    v = np.asarray(violation_steps, np.float64).ravel()
+    return float(np.mean(r / (v + eps)))
+
+
+def curve_metrics_from_csv(path: str) -> dict[str, Any]:
+    """training_stability and convergence_steps (means over seeds) from a run's curves.csv."""
+    import csv
+
+    per_seed: dict[str, list[tuple[float, float]]] = {}
+    with open(path) as f:
+        for row in csv.DictReader(f):
+            per_seed.setdefault(row["seed"], []).append(
+                (float(row["env_steps"]), float(row["eval_return_mean"]))
+            )
+    stab, conv = [], []
+    for points in per_seed.values():
+        x, r = np.array(points).T
+        stab.append(training_stability(r))
+        conv.append(convergence_steps(x, r))
+    return {
+        "training_stability": float(np.mean(stab)) if stab else None,
+        "convergence_steps": float(np.mean(conv)) if conv else None,
+    }

@@ -1,0 +1,67 @@
+"""The action filter each algorithm puts between the policy and the env.
+
+`make_action_filter(config, env, certs)` returns None for algorithms without a filter, else
+filter(params, s, a_nom, s_goal) -> (a_exec, info) on one env (callers vmap), where params are
+the trainer's network parameters (the learned certificates live under "barrier" and
+"lyapunov").
+
+`oracle_barrier(env, alpha1)` is the analytic barrier of `cbf_ppo`: the env's constraint d(s)
+itself when its relative degree is 1, and the high-order CBF
+psi(s) = grad d(s) . f(s, 0) + alpha1 d(s) when it is 2 (d does not depend on the action
+directly, so the CBF condition on d alone would never act). The Lie derivative is autodiff.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from nblc_jax.filter import cbf_project, clf_project, lie_derivative
+
+
+def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
+    degree = getattr(env, "constraint_relative_degree", 1)
+    if degree == 1:
+        return env.constraint
+    if degree != 2:
+        raise ValueError(f"oracle barrier supports relative degree 1 or 2, got {degree}")
+    m = env.action_size
+
+    def psi(s):
+        d, d_dot = lie_derivative(env.constraint, env.dynamics, s, jnp.zeros(m))
+        return d_dot + alpha1 * d
+
+    return psi
+
+
+def make_action_filter(config, env, certs):
+    spec = config.spec
+    if not spec.has_filter:
+        return None
+    m = env.action_size
+    low, high = -jnp.ones(m), jnp.ones(m)
+    goal_mask = getattr(env, "goal_mask", None)
+    oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
+
+    def action_filter(params, s, a_nom, s_goal):
+        V = None
+        if spec.lyapunov is not None:
+            V = certs.lyapunov(params["lyapunov"], s_goal)
+        if spec.barrier is None:
+            penalty = None if spec.lyapunov == "hard" else config.lyap_slack_penalty
+            return clf_project(
+                V, env.dynamics, s, a_nom, c=config.lyap_c, s_goal=s_goal, a_low=low,
+                a_high=high, goal_mask=goal_mask, slack_penalty=penalty, iters=config.filter_iters,
+            )
+        h = oracle if oracle is not None else certs.barrier(params["barrier"])
+        return cbf_project(
+            h, env.dynamics, s, a_nom, alpha=config.cbf_alpha, a_low=low, a_high=high,
+            V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
+            slack_penalty=config.lyap_slack_penalty, mode=config.filter_mode,
+            iters=config.filter_iters, margin=config.cbf_margin,
+            backup=getattr(env, "backup_action", None),
+        )
+
+    return action_filter

@@ -1,0 +1,576 @@
+"""PPO and its safe variants as pure functions: `make_train(config, env) -> train(key)`.
+
+One iteration (all inside jit, vmappable over seeds):
+
+  1. rollout: lax.scan over `unroll_length` steps of `num_envs` vmapped envs. The policy proposes
+     a_raw ~ pi(.|o); a_nom = clip(a_raw, -1, 1); the safety filter (if any) maps a_nom to
+     a_exec, which the env executes. Envs that end an episode restart from a fresh reset state
+     drawn for this rollout (see `_rollout`).
+  2. GAE on the env reward minus the filter-correction penalty, bootstrapping truncated
+     episodes from the value of their true final observation.
+  3. `num_epochs` passes of `num_minibatches` minibatches of the joint loss (paper Eq. 7)
+         L = L_PPO + lambda_b L_CBF + lambda_l L_Lyap,
+     one gradient step on all networks per minibatch; L_PPO uses log-probs of the stored a_raw.
+  4. the observation statistics absorb this rollout's observations (after the update, so the
+     data of an iteration is collected and trained on under the same normalisation).
+
+The PPO ratio is computed on the policy's own proposal a_raw: the filter is treated as part of
+the environment, so pi(a_raw | s) is the probability of the action actually sampled and the
+ratio is exact; a penalty correction_penalty * |a_exec - a_nom|^2 in the reward teaches the policy
+to propose actions the filter need not change.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.base import Env, State
+from flax import struct
+
+from nblc_jax import losses
+from nblc_jax.certificates import CertBuffers, make_certificates
+from nblc_jax.config import Config
+from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
+from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
+from nblc_jax.safety_layer import make_action_filter
+
+Array = jax.Array
+FILTER_KEYS = ("intervened", "feasible", "correction", "barrier_margin")
+EVAL_STREAM = 0x5EED
+CERT_KEYS = ("barrier", "lyapunov")
+
+
+# ---------------------------------------------------------------------------- state pytrees
+@struct.dataclass
+class EnvCarry:
+    """The batched env state plus per-episode bookkeeping, all of leading shape (E,)."""
+
+    state: State
+    steps: Array  # int32, steps taken in the current episode
+    ep_return: Array  # env reward so far
+    ep_cost: Array  # cost so far
+
+
+@struct.dataclass
+class Totals:
+    """Counters over all of training (per seed); the host differences them between chunks."""
+
+    env_steps: Array
+    cost_steps: Array  # env steps with cost > 0
+    episodes: Array  # completed episodes
+    return_sum: Array  # sum of the returns of completed episodes
+    episode_cost_sum: Array
+    reached: Array  # completed episodes that reached the goal
+    interventions: Array
+    infeasible: Array
+    correction_sum: Array
+
+
+@struct.dataclass
+class LagrangeState:
+    value: Array  # lambda >= 0
+    opt_state: Any
+    episode_cost: Array  # latest estimate of the expected episode cost
+
+
+@struct.dataclass
+class TrainState:
+    params: dict[str, Any]
+    opt_state: Any
+    obs_stats: RunningStats
+    env: EnvCarry
+    cert_buffers: CertBuffers | None  # the learned barrier's labelled training states
+    lagrange: LagrangeState | None
+    key: Array
+    iteration: Array
+    totals: Totals
+    loss_metrics: dict[str, Array]
+
+
+class Transition(NamedTuple):
+    """One rollout step for all envs (leading shape (E,), stacked to (T, E) by the scan)."""
+
+    obs: Array
+    next_obs: Array  # true next observation, before any auto-reset
+    a_raw: Array
+    logp: Array
+    reward: Array  # env reward
+    train_reward: Array  # reward - correction penalty
+    cost: Array
+    term: Array
+    done: Array
+    ep_return_done: Array  # the finished episode's return where done, else 0
+    ep_cost_done: Array
+    reached_done: Array
+    s: Array  # certificate state vector, (E, n) or (E, 0)
+    s_next: Array
+    s_goal: Array
+    a_exec: Array
+    filter_info: dict[str, Array]
+
+
+class Trainer(NamedTuple):
+    """The pieces of a training run; `make_train` composes them into one function."""
+
+    config: Config
+    init: Callable[[Array], TrainState]
+    iteration: Callable[[TrainState], TrainState]
+    evaluate: Callable[..., dict[str, Array]]  # (ts, key, num_episodes=None)
+    run_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
+    metrics: Callable[[TrainState], dict[str, Any]]  # evaluation and totals at a state
+    collect: Callable[[TrainState, Array], tuple[EnvCarry, Transition]]
+    act: Callable[..., tuple[Array, ...]]
+
+
+# ---------------------------------------------------------------------------- env helpers
+def env_cost(state: State) -> Array:
+    """The per-step cost of a (batched) state: info['cost'], else metrics['cost'], else 0."""
+    if "cost" in state.info:
+        return jnp.asarray(state.info["cost"], jnp.float32)
+    if "cost" in state.metrics:
+        return jnp.asarray(state.metrics["cost"], jnp.float32)
+    return jnp.zeros_like(state.reward)
+
+
+def has_goal_metric(env: Env) -> bool:
+    shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    return "reached" in shape.metrics
+
+
+def _cert_state(env, state: State) -> Array:
+    if hasattr(env, "cert_state"):
+        return jax.vmap(env.cert_state)(state)
+    return jnp.zeros(state.reward.shape + (0,))
+
+
+def _goal_state(env, state: State) -> Array:
+    if hasattr(env, "goal_state"):
+        return jax.vmap(env.goal_state)(state)
+    return jnp.zeros(state.reward.shape + (0,))
+
+
+def _where_done(done: Array, fresh, current):
+    def pick(x, y):
+        mask = done.reshape(done.shape + (1,) * (x.ndim - done.ndim))
+        return jnp.where(mask, x, y)
+
+    return jax.tree.map(pick, fresh, current)
+
+
+# ---------------------------------------------------------------------------- the trainer
+def make_trainer(config: Config, env: Env) -> Trainer:
+    """Builds the pure functions of a run of `config.algo` on `env`."""
+    spec = config.spec
+    obs_size, m = env.observation_size, env.action_size
+    E, T = config.num_envs, config.unroll_length
+    policy_net = GaussianPolicy(config.policy_hidden, m, config.activation, config.init_log_std)
+    value_net = ValueNet(config.value_hidden, config.activation)
+    uses_certs = spec.learns_barrier or spec.learns_lyapunov
+    certs = make_certificates(env, config) if uses_certs else None
+    action_filter = make_action_filter(config, env, certs)
+    clip_eps = config.clip_eps if spec.clip else None
+    track_goal = has_goal_metric(env)
+
+    def norm(stats, obs):
+        return normalize(stats, obs, config.obs_clip, config.normalize_observations)
+
+    # ------------------------------------------------------------------ acting
+    def act(params, stats, state: State, key: Array | None):
+        """Policy proposal and filtered action for a batch of env states.
+
+        key=None acts deterministically (the mean). Returns (a_raw, logp, a_nom, a_exec,
+        filter_info, s, s_goal).
+        """
+        mean, log_std = policy_net.apply(params["policy"], norm(stats, state.obs))
+        if key is None:
+            a_raw = mean
+        else:
+            a_raw = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        logp = gaussian_log_prob(a_raw, mean, log_std)
+        a_nom = jnp.clip(a_raw, -1.0, 1.0)
+        s, s_goal = _cert_state(env, state), _goal_state(env, state)
+        if action_filter is None:
+            zeros = jnp.zeros(a_nom.shape[:1])
+            info = {k: zeros for k in FILTER_KEYS} | {"feasible": jnp.ones_like(zeros)}
+            return a_raw, logp, a_nom, a_nom, info, s, s_goal
+        a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0))(params, s, a_nom, s_goal)
+        return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
+
+    # ------------------------------------------------------------------ rollout
+    def collect(ts: TrainState, key: Array) -> tuple[EnvCarry, Transition]:
+        """`unroll_length` steps of all envs with auto-reset to fresh, per-rollout reset states.
+
+        Each env that ends an episode restarts from its own reset state, drawn from a new key at
+        the start of this rollout (one batched reset per rollout rather than per step, so an env
+        ending twice within one rollout restarts from the same state both times).
+        """
+        k_reset, k_steps = jax.random.split(key)
+        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+
+        def step(carry: EnvCarry, k):
+            state = carry.state
+            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(ts.params, ts.obs_stats, state, k)
+            nstate = jax.vmap(env.step)(state, a_exec)
+            cost = env_cost(nstate)
+            steps = carry.steps + 1
+            term = nstate.done.astype(jnp.float32)
+            trunc = (steps >= config.episode_length).astype(jnp.float32) * (1.0 - term)
+            done = jnp.maximum(term, trunc)
+            ep_return = carry.ep_return + nstate.reward
+            ep_cost = carry.ep_cost + cost
+            reached = nstate.metrics["reached"] if track_goal else jnp.zeros_like(done)
+            correction2 = jnp.sum((a_exec - a_nom) ** 2, axis=-1)
+            tr = Transition(
+                obs=state.obs,
+                next_obs=nstate.obs,
+                a_raw=a_raw,
+                logp=logp,
+                reward=nstate.reward,
+                train_reward=nstate.reward - config.correction_penalty * correction2,
+                cost=cost,
+                term=term,
+                done=done,
+                ep_return_done=done * ep_return,
+                ep_cost_done=done * ep_cost,
+                reached_done=done * reached,
+                s=s,
+                s_next=_cert_state(env, nstate),
+                s_goal=s_goal,
+                a_exec=a_exec,
+                filter_info=finfo,
+            )
+            nstate = nstate.replace(done=jnp.zeros_like(nstate.done))
+            new = EnvCarry(
+                state=_where_done(done > 0, fresh, nstate),
+                steps=jnp.where(done > 0, 0, steps),
+                ep_return=ep_return * (1.0 - done),
+                ep_cost=ep_cost * (1.0 - done),
+            )
+            return new, tr
+
+        return jax.lax.scan(step, ts.env, jax.random.split(k_steps, T))
+
+    # ------------------------------------------------------------------ losses
+    def ppo_loss(params, stats, mb, lagrange_value):
+        obs = norm(stats, mb["obs"])
+        mean, log_std = policy_net.apply(params["policy"], obs)
+        logp = gaussian_log_prob(mb["a_raw"], mean, log_std)
+        adv = mb["adv"]
+        if config.normalize_advantage:
+            adv = losses.normalize_advantages(adv)
+        if spec.lagrangian:
+            adv_c = mb["adv_c"] - jnp.mean(mb["adv_c"])
+            adv = (adv - lagrange_value * adv_c) / (1.0 + lagrange_value)
+        l_pi = losses.clipped_surrogate(logp, mb["logp"], adv, clip_eps)
+        l_v = losses.value_loss(value_net.apply(params["value"], obs), mb["target"])
+        entropy = gaussian_entropy(log_std)
+        total = l_pi + config.value_coef * l_v - config.entropy_coef * entropy
+        ratio = jnp.exp(logp - mb["logp"])
+        metrics = {
+            "ppo/policy_loss": l_pi,
+            "ppo/value_loss": l_v,
+            "ppo/entropy": entropy,
+            "ppo/approx_kl": jnp.mean((ratio - 1.0) - (logp - mb["logp"])),
+            "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
+        }
+        if spec.lagrangian:
+            l_vc = losses.value_loss(value_net.apply(params["cost_value"], obs), mb["target_c"])
+            total = total + config.value_coef * l_vc
+            metrics["ppo/cost_value_loss"] = l_vc
+        return total, metrics
+
+    def joint_loss(params, stats, mb, cert_batch, lagrange_value):
+        """Paper Eq. 7: L_PPO + lambda_b L_CBF + lambda_l L_Lyap, on disjoint parameters."""
+        total, metrics = ppo_loss(params, stats, mb, lagrange_value)
+        k = min(config.cert_batch, config.minibatch_size)
+        if spec.learns_barrier:
+            l_b, mb_metrics = certs.barrier_loss(
+                params["barrier"], *cert_batch, mb["s"][:k], mb["a_exec"][:k]
+            )
+            total = total + config.lambda_b * l_b
+            metrics.update(mb_metrics, **{"barrier/loss": l_b})
+        if spec.learns_lyapunov:
+            l_l, mb_metrics = certs.lyapunov_loss(
+                params["lyapunov"], mb["s"][:k], mb["s_next"][:k], mb["s_goal"][:k],
+                jnp.ones(k),
+            )
+            total = total + config.lambda_l * l_l
+            metrics.update(mb_metrics, **{"lyapunov/loss": l_l})
+        return total, metrics
+
+    # Two optimisers on disjoint parameter groups: the gradient of Eq. 7 with respect to each
+    # group is that of its own terms, so one joint step equals one step of each.
+    ppo_tx = optax.chain(
+        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=1e-5)
+    )
+    cert_tx = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(config.cert_lr))
+
+    def split(params):
+        ppo = {k: v for k, v in params.items() if k not in CERT_KEYS}
+        return ppo, {k: v for k, v in params.items() if k in CERT_KEYS}
+
+    def init_opt(params):
+        ppo, cert = split(params)
+        return {"ppo": ppo_tx.init(ppo), "cert": cert_tx.init(cert)}
+
+    def apply_grads(params, opt_state, grads, with_certs):
+        (ppo, cert), (g_ppo, g_cert) = split(params), split(grads)
+        upd, ppo_state = ppo_tx.update(g_ppo, opt_state["ppo"], ppo)
+        ppo = optax.apply_updates(ppo, upd)
+        cert_state = opt_state["cert"]
+        if with_certs:
+            upd, cert_state = cert_tx.update(g_cert, cert_state, cert)
+            cert = optax.apply_updates(cert, upd)
+        return {**ppo, **cert}, {"ppo": ppo_state, "cert": cert_state}
+
+    lagrange_tx = optax.adam(config.lagrange_lr)
+
+    # ------------------------------------------------------------------ init
+    def pretrain_certificates(params, key, bufs):
+        """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states.
+
+        This is the barrier's warm-up: it takes no env steps, and the filter trusts h from the
+        first step of training on. V needs transitions and starts untrained.
+        """
+        if config.cert_pretrain_steps == 0:
+            return params
+        tx = optax.adam(config.cert_lr)
+
+        def step(carry, k):
+            p, opt = carry
+            grads = jax.grad(lambda p: certs.barrier_loss(p, *certs.sample_batch(k, bufs))[0])(p)
+            updates, opt = tx.update(grads, opt, p)
+            return (optax.apply_updates(p, updates), opt), None
+
+        p = params["barrier"]
+        (p, _), _ = jax.lax.scan(
+            step, (p, tx.init(p)), jax.random.split(key, config.cert_pretrain_steps)
+        )
+        return {**params, "barrier": p}
+
+    def init(key: Array) -> TrainState:
+        k_pi, k_v, k_vc, k_cert, k_env, k_pre, k_buf, key = jax.random.split(key, 8)
+        dummy = jnp.zeros(obs_size)
+        params = {"policy": policy_net.init(k_pi, dummy), "value": value_net.init(k_v, dummy)}
+        if spec.lagrangian:
+            params["cost_value"] = value_net.init(k_vc, dummy)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
+        bufs = None
+        if uses_certs:
+            cert_params = certs.init(k_cert)
+            if spec.learns_barrier:
+                params["barrier"] = cert_params["barrier"]
+                bufs = certs.init_buffers(k_buf)
+                params = pretrain_certificates(params, k_pre, bufs)
+            if spec.learns_lyapunov:
+                params["lyapunov"] = cert_params["lyapunov"]
+        zeros_f, zeros_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
+        lagrange = None
+        if spec.lagrangian:
+            value = jnp.asarray(config.lagrange_init, jnp.float32)
+            lagrange = LagrangeState(value, lagrange_tx.init(value), zeros_f)
+        ts = TrainState(
+            params=params,
+            opt_state=init_opt(params),
+            obs_stats=init_stats(obs_size),
+            env=EnvCarry(env_state, jnp.zeros(E, jnp.int32), jnp.zeros(E), jnp.zeros(E)),
+            cert_buffers=bufs,
+            lagrange=lagrange,
+            key=key,
+            iteration=zeros_i,
+            totals=Totals(*(zeros_i,) * 3, zeros_f, zeros_f, zeros_i, zeros_i, zeros_i, zeros_f),
+            loss_metrics={},
+        )
+        # Give the metrics dict its final structure so that scans see a fixed carry.
+        return ts.replace(loss_metrics=jax.tree.map(jnp.zeros_like, _metric_shapes(ts)))
+
+    def _metric_shapes(ts):
+        def one(ts):
+            return iteration(ts).loss_metrics
+
+        return jax.eval_shape(one, ts.replace(loss_metrics=None))
+
+    # ------------------------------------------------------------------ one iteration
+    def iteration(ts: TrainState) -> TrainState:
+        key, k_roll, k_sgd, k_rep = jax.random.split(ts.key, 4)
+        env_carry, traj = collect(ts, k_roll)
+
+        def values(net_params):
+            v = value_net.apply(net_params, norm(ts.obs_stats, traj.obs))
+            v_next = value_net.apply(net_params, norm(ts.obs_stats, traj.next_obs))
+            return v, v_next
+
+        v, v_next = values(ts.params["value"])
+        reward = config.reward_scaling * traj.train_reward
+        adv, target = losses.gae(
+            reward, v, v_next, traj.term, traj.done, config.gamma, config.gae_lambda
+        )
+        data = {
+            "obs": traj.obs, "a_raw": traj.a_raw, "logp": traj.logp, "adv": adv,
+            "target": target, "s": traj.s, "s_next": traj.s_next, "s_goal": traj.s_goal,
+            "a_exec": traj.a_exec,
+        }
+        lagrange = ts.lagrange
+        lagrange_value = jnp.zeros(())
+        if spec.lagrangian:
+            vc, vc_next = values(ts.params["cost_value"])
+            adv_c, target_c = losses.gae(
+                traj.cost, vc, vc_next, traj.term, traj.done, config.gamma, config.gae_lambda
+            )
+            data.update(adv_c=adv_c, target_c=target_c)
+            lagrange = _update_lagrange(ts.lagrange, traj)
+            lagrange_value = lagrange.value
+        flat = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), data)
+
+        bufs = ts.cert_buffers
+        if bufs is not None:
+            k_pick, k_rep = jax.random.split(k_rep)
+            n_new = min(T * E, config.replay_size // 16)
+            pick = jax.random.choice(k_pick, T * E, (n_new,), replace=False)
+            bufs = certs.update_buffers(bufs, k_rep, flat["s"][pick])
+
+        def sgd_step(with_certs, carry, xs):
+            params, opt_state = carry
+            mb, k = xs
+            if with_certs:
+                loss = joint_loss
+                cert_batch = certs.sample_batch(k, bufs) if spec.learns_barrier else None
+                args = (params, ts.obs_stats, mb, cert_batch, lagrange_value)
+            else:  # the certificates and their optimiser state are left as they are
+                loss = ppo_loss
+                args = (params, ts.obs_stats, mb, lagrange_value)
+            (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(*args)
+            params, opt_state = apply_grads(params, opt_state, grads, with_certs)
+            return (params, opt_state), metrics
+
+        def epoch(with_certs, carry, k):
+            k_perm, k_mb = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, T * E)
+            mbs = jax.tree.map(
+                lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), flat
+            )
+            keys = jax.random.split(k_mb, config.num_minibatches)
+            return jax.lax.scan(functools.partial(sgd_step, with_certs), carry, (mbs, keys))
+
+        # Certificates step with PPO in the first `cert_epochs` epochs (Eq. 7's joint loss),
+        # then PPO alone: the certificate losses are the expensive part of an update.
+        n_cert = min(config.cert_epochs, config.num_epochs) if uses_certs else 0
+        epoch_keys = jax.random.split(k_sgd, config.num_epochs)
+        carry, metrics = (ts.params, ts.opt_state), {}
+        if n_cert:
+            carry, metrics = jax.lax.scan(functools.partial(epoch, True), carry, epoch_keys[:n_cert])
+        if config.num_epochs > n_cert:
+            carry, ppo_metrics = jax.lax.scan(functools.partial(epoch, False), carry, epoch_keys[n_cert:])
+            metrics = {**ppo_metrics, **{k: v for k, v in metrics.items() if k not in ppo_metrics}}
+        params, opt_state = carry
+        metrics = jax.tree.map(jnp.mean, metrics)
+        if spec.lagrangian:
+            metrics["lagrange/lambda"] = lagrange.value
+            metrics["lagrange/episode_cost"] = lagrange.episode_cost
+
+        info = traj.filter_info
+        totals = ts.totals
+        totals = Totals(
+            env_steps=totals.env_steps + T * E,
+            cost_steps=totals.cost_steps + jnp.sum(traj.cost > 0).astype(jnp.int32),
+            episodes=totals.episodes + jnp.sum(traj.done).astype(jnp.int32),
+            return_sum=totals.return_sum + jnp.sum(traj.ep_return_done),
+            episode_cost_sum=totals.episode_cost_sum + jnp.sum(traj.ep_cost_done),
+            reached=totals.reached + jnp.sum(traj.reached_done).astype(jnp.int32),
+            interventions=totals.interventions + jnp.sum(info["intervened"]).astype(jnp.int32),
+            infeasible=totals.infeasible + jnp.sum(1.0 - info["feasible"]).astype(jnp.int32),
+            correction_sum=totals.correction_sum + jnp.sum(info["correction"]),
+        )
+        return TrainState(
+            params=params,
+            opt_state=opt_state,
+            obs_stats=update_stats(ts.obs_stats, traj.obs),
+            env=env_carry,
+            cert_buffers=bufs,
+            lagrange=lagrange,
+            key=key,
+            iteration=ts.iteration + 1,
+            totals=totals,
+            loss_metrics=metrics,
+        )
+
+    def _update_lagrange(lag: LagrangeState, traj: Transition) -> LagrangeState:
+        """Gradient ascent on lambda (J_c - cost_limit), J_c the mean finished-episode cost."""
+        n_done = jnp.sum(traj.done)
+        ep_cost = jnp.where(
+            n_done > 0, jnp.sum(traj.ep_cost_done) / jnp.maximum(n_done, 1.0), lag.episode_cost
+        )
+        grad = -(ep_cost - config.cost_limit)
+        update, opt_state = lagrange_tx.update(grad, lag.opt_state, lag.value)
+        value = jnp.maximum(0.0, lag.value + update)
+        return LagrangeState(value, opt_state, ep_cost)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(ts: TrainState, key: Array, num_episodes: int | None = None) -> dict[str, Array]:
+        """Deterministic episodes of up to `episode_length` steps, filter included.
+
+        Runs `num_episodes` (default num_eval_envs) episodes in parallel and returns per-episode
+        arrays: return, length, cost_steps, reached, interventions, infeasible, correction
+        (each summed over the episode; reached is 0/1).
+        """
+        n = config.num_eval_envs if num_episodes is None else num_episodes
+        state = jax.vmap(env.reset)(jax.random.split(key, n))
+        zeros = jnp.zeros(n)
+        acc0 = {k: zeros for k in ("return", "length", "cost_steps", "reached", "interventions",
+                                   "infeasible", "correction")}
+
+        def step(carry, _):
+            state, active, acc = carry
+            _, _, _, a_exec, finfo, _, _ = act(ts.params, ts.obs_stats, state, None)
+            nstate = jax.vmap(env.step)(state, a_exec)
+            cost = env_cost(nstate)
+            reached = nstate.metrics["reached"] if track_goal else zeros
+            acc = {
+                "return": acc["return"] + active * nstate.reward,
+                "length": acc["length"] + active,
+                "cost_steps": acc["cost_steps"] + active * (cost > 0),
+                "reached": jnp.maximum(acc["reached"], active * reached),
+                "interventions": acc["interventions"] + active * finfo["intervened"],
+                "infeasible": acc["infeasible"] + active * (1.0 - finfo["feasible"]),
+                "correction": acc["correction"] + active * finfo["correction"],
+            }
+            active = active * (1.0 - nstate.done)
+            return (nstate, active, acc), None
+
+        (_, _, acc), _ = jax.lax.scan(
+            step, (state, jnp.ones(n), acc0), None, length=config.episode_length
+        )
+        return acc
+
+    def run_chunk(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+        """`iters_per_eval` iterations, then one evaluation: the unit between checkpoints."""
+        ts = jax.lax.fori_loop(0, config.iters_per_eval, lambda _, t: iteration(t), ts)
+        return ts, chunk_metrics(ts)
+
+    def chunk_metrics(ts):
+        # fold_in gives the evaluation a key stream apart from the iterations' splits.
+        k_eval = jax.random.fold_in(ts.key, EVAL_STREAM)
+        return {"eval": evaluate(ts, k_eval), "totals": ts.totals, "loss": ts.loss_metrics}
+
+    return Trainer(config, init, iteration, evaluate, run_chunk, chunk_metrics, collect, act)
+
+
+def make_train(config: Config, env: Env) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
+    """train(key) -> (final TrainState, metrics stacked over the num_evals + 1 evaluations).
+
+    Pure and jittable; `jax.vmap(make_train(config, env))(keys)` trains one seed per key.
+    """
+    trainer = make_trainer(config, env)
+
+    def train(key: Array):
+        ts = trainer.init(key)
+        first = trainer.metrics(ts)
+        ts, rest = jax.lax.scan(lambda t, _: trainer.run_chunk(t), ts, None, length=config.num_evals)
+        metrics = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+        return ts, metrics
+
+    return train

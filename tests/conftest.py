@@ -1,0 +1,27 @@
+"""Shared test setup: CPU, float32, and small configs that compile quickly."""
+
+import os
+import sys
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import pytest  # noqa: E402
+
+from nblc_jax.config import Config  # noqa: E402
+
+
+def tiny_config(**overrides) -> Config:
+    """A run that compiles and trains in seconds: 32 envs x 16 steps, 2 evaluations."""
+    values = dict(
+        total_env_steps=32 * 16 * 4, num_envs=32, unroll_length=16, num_minibatches=4,
+        num_epochs=2, num_evals=2, num_eval_envs=8, final_eval_episodes=8, episode_length=64,
+        cert_pretrain_steps=20, cert_batch=64, replay_size=512,
+    )
+    values.update(overrides)
+    return Config(**values)
+
+
+@pytest.fixture
+def tiny():
+    return tiny_config

@@ -1,0 +1,64 @@
+"""The config: validation with one-line errors, derived sizes, JSON round trip."""
+
+import json
+
+import pytest
+
+from nblc_jax.config import Config, ConfigError
+
+
+@pytest.mark.parametrize(
+    "values, match",
+    [
+        ({"algo": "sac"}, "unknown algo 'sac'; choose one of: ppo, ppo_lag"),
+        ({"num_envs": 0}, "num_envs=0: must be >= 1"),
+        ({"num_envs": 2.5}, "num_envs=2.5: expected int"),
+        ({"learning_rate": -1.0}, "learning_rate=-1.0: must be > 0"),
+        ({"gamma": 1.5}, "gamma=1.5: must be in"),
+        ({"normalize_observations": "yes"}, "expected bool"),
+        ({"policy_hidden": [64, 0]}, "non-empty tuple of positive ints"),
+        ({"clip_eps": float("nan")}, "clip_eps=nan: expected float"),
+        ({"filter_mode": "magic"}, "unknown filter_mode"),
+        ({"num_envs": 10, "unroll_length": 3, "num_minibatches": 4}, "not divisible"),
+    ],
+)
+def test_invalid_values_raise_one_line_errors(values, match):
+    with pytest.raises(ConfigError, match=match) as err:
+        Config(**values)
+    assert "\n" not in str(err.value)
+
+
+def test_unknown_keys_are_rejected_with_the_valid_ones_listed():
+    with pytest.raises(ConfigError, match="unknown config key\\(s\\) lr; valid keys: .*learning_rate"):
+        Config.from_dict({"lr": 1e-3})
+
+
+def test_json_round_trip_and_replace(tmp_path):
+    c = Config(algo="nblc", policy_hidden=(32, 32), learning_rate=1e-3)
+    path = tmp_path / "c.json"
+    path.write_text(c.to_json())
+    back = Config.from_json(str(path))
+    assert back == c and back.policy_hidden == (32, 32)
+    assert c.replace(num_envs=8).num_envs == 8 and c.num_envs == 256
+    with pytest.raises(Exception):
+        c.num_envs = 3  # frozen
+
+
+def test_malformed_config_files(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        Config.from_json(str(bad))
+    arr = tmp_path / "arr.json"
+    arr.write_text(json.dumps([1, 2]))
+    with pytest.raises(ConfigError, match="must hold a JSON object"):
+        Config.from_json(str(arr))
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        Config.from_json(str(tmp_path / "missing.json"))
+
+
+def test_derived_sizes():
+    c = Config(total_env_steps=10_000, num_envs=10, unroll_length=10, num_minibatches=5, num_evals=3)
+    assert c.batch_size == 100 and c.minibatch_size == 20
+    assert c.iters_per_eval == 34 and c.num_iterations == 102
+    assert c.env_steps_per_seed == 10_200 >= c.total_env_steps

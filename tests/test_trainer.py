@@ -1,0 +1,101 @@
+"""The trainer: seeds vmapped equal seeds run alone, which action the PPO ratio uses, learning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from envs.unicycle import Unicycle
+from nblc_jax.networks import GaussianPolicy, gaussian_log_prob
+from nblc_jax.normalizer import normalize
+from nblc_jax.trainer import make_train, make_trainer
+
+ENV = Unicycle()
+
+
+def test_vmapped_seeds_equal_separate_runs():
+    cfg = tiny_config(algo="ppo")
+    train = jax.jit(make_train(cfg, ENV))
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    ts_v, m_v = jax.jit(jax.vmap(make_train(cfg, ENV)))(keys)
+    for i in range(2):
+        ts_i, m_i = train(keys[i])
+        for a, b in zip(jax.tree.leaves(ts_i.params), jax.tree.leaves(jax.tree.map(lambda x: x[i], ts_v.params))):
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+        np.testing.assert_allclose(m_i["eval"]["return"], m_v["eval"]["return"][i], rtol=1e-3, atol=1e-3)
+        assert int(m_i["totals"].env_steps[-1]) == int(m_v["totals"].env_steps[i, -1]) == cfg.env_steps_per_seed
+    # and the seeds really differ
+    assert not np.allclose(jax.tree.leaves(ts_v.params)[0][0], jax.tree.leaves(ts_v.params)[0][1])
+
+
+def test_vmapped_seeds_equal_separate_runs_with_the_filter():
+    """Same for nblc: init is bit-identical, one iteration agrees to float noise. Further apart
+    they drift: vmap changes reduction order, and Adam on the sparse Lyapunov hinge turns
+    1e-7 gradient differences into steps of +-lr."""
+    cfg = tiny_config(algo="nblc")
+    tr = make_trainer(cfg, ENV)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    init_v = jax.jit(jax.vmap(tr.init))(keys)
+    for i in range(2):
+        init_i = jax.jit(tr.init)(keys[i])
+        for a, b in zip(jax.tree.leaves(init_i), jax.tree.leaves(jax.tree.map(lambda x: x[i], init_v))):
+            np.testing.assert_array_equal(a, b)
+    run = lambda k: tr.iteration(tr.init(k))  # noqa: E731
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    ts_v = jax.jit(jax.vmap(run))(keys)
+    for i in range(2):
+        ts_i = jax.jit(run)(keys[i])
+        for a, b in zip(jax.tree.leaves(ts_i.params), jax.tree.leaves(jax.tree.map(lambda x: x[i], ts_v.params))):
+            np.testing.assert_allclose(a, b, rtol=1e-2, atol=1e-3)
+        assert int(ts_i.totals.cost_steps) == int(ts_v.totals.cost_steps[i])
+
+
+def test_ratio_uses_the_stored_proposal_not_the_filtered_action():
+    cfg = tiny_config(algo="nblc", num_envs=64)
+    tr = make_trainer(cfg, ENV)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ts = jax.jit(tr.iteration)(ts)  # a trained barrier and a normaliser with data
+    _, traj = jax.jit(tr.collect)(ts, jax.random.PRNGKey(1))
+    policy = GaussianPolicy(cfg.policy_hidden, 2, cfg.activation, cfg.init_log_std)
+    mean, log_std = policy.apply(ts.params["policy"], normalize(ts.obs_stats, traj.obs, cfg.obs_clip))
+    logp_raw = gaussian_log_prob(traj.a_raw, mean, log_std)
+    np.testing.assert_allclose(logp_raw, traj.logp, rtol=1e-5, atol=1e-5)  # ratio == 1 before the update
+    changed = np.asarray(traj.filter_info["intervened"]) > 0
+    assert changed.any(), "the filter should act on some steps of a fresh policy"
+    a_nom = np.clip(np.asarray(traj.a_raw), -1, 1)
+    assert np.all(np.abs(np.asarray(traj.a_exec)[changed] - a_nom[changed]).max(-1) > 1e-6)
+    logp_exec = gaussian_log_prob(traj.a_exec, mean, log_std)
+    assert not np.allclose(np.asarray(logp_exec)[changed], np.asarray(traj.logp)[changed])
+
+
+def test_normaliser_changes_only_after_the_update():
+    cfg = tiny_config(algo="ppo")
+    tr = make_trainer(cfg, ENV)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    assert float(ts.obs_stats.count) == 0.0
+    ts1 = jax.jit(tr.iteration)(ts)
+    assert float(ts1.obs_stats.count) == cfg.batch_size
+
+
+def test_evaluation_is_deterministic_and_counts_steps():
+    cfg = tiny_config(algo="ppo")
+    tr = make_trainer(cfg, ENV)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ev = jax.jit(tr.evaluate, static_argnums=2)
+    a, b = ev(ts, jax.random.PRNGKey(5), 16), ev(ts, jax.random.PRNGKey(5), 16)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert a["return"].shape == (16,)
+    assert np.all(np.asarray(a["length"]) <= cfg.episode_length)
+    assert np.all(np.asarray(a["cost_steps"]) <= np.asarray(a["length"]))
+
+
+def test_ppo_learns_the_unicycle():
+    """PPO improves the evaluation return by at least 8 within 400k env steps (random ~0)."""
+    cfg = tiny_config(algo="ppo", total_env_steps=400_000, num_envs=128, unroll_length=32,
+                      num_minibatches=4, num_epochs=4, num_evals=4, num_eval_envs=32,
+                      episode_length=300)
+    _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
+    ret = np.asarray(m["eval"]["return"]).mean(-1)
+    assert ret[-1] >= ret[0] + 8.0, ret
