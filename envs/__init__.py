@@ -33,7 +33,7 @@ class EnvSpec:
 REGISTRY: dict[str, EnvSpec] = {
     "unicycle": EnvSpec(
         Unicycle,
-        {"episode_length": 300},
+        {"episode_length": 300, "total_env_steps": 2_000_000},
         "planar unicycle, acceleration control, 7 circular hazards (analytic)",
     ),
 }

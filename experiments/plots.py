@@ -23,7 +23,9 @@ def read_curves(path: str) -> dict[str, np.ndarray]:
 
 
 def band(ax, x, y, label=None, color=None):
-    """Mean over seeds with a min-max band; x, y of shape (seeds, K)."""
+    """Mean over seeds with a min-max band; x, y of shape (seeds, K); NaN columns are skipped."""
+    keep = ~np.all(np.isnan(y), axis=0)
+    x, y = x[:, keep], y[:, keep]
     mean = np.nanmean(y, axis=0)
     line = ax.plot(x[0], mean, label=label, color=color)[0]
     if y.shape[0] > 1:

@@ -24,7 +24,9 @@ import numpy as np
 from nblc_jax import metrics as M
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
-from nblc_jax.trainer import has_goal_metric, make_trainer
+from nblc_jax.trainer import EVAL_STREAM, has_goal_metric, make_trainer
+
+FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
 CURVE_FIELDS = [
     "seed", "eval_index", "env_steps", "wall_s", "eval_return_mean", "eval_return_std",
@@ -65,11 +67,32 @@ class Run:
         if not self.quiet:
             print(msg, flush=True)
 
-    def _compile(self, fn, *args):
+    def _compile_all(self, keys):
+        """Compiles init, one chunk and one evaluation concurrently (XLA compiles outside the GIL).
+
+        The chunk and the evaluation are lowered from the abstract training state, so none of
+        them waits for another.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        tr = self.trainer
+        abstract = jax.eval_shape(jax.vmap(tr.init), keys)
+        jobs = {
+            "init": (jax.vmap(tr.init), (keys,)),
+            "chunk": (jax.vmap(tr.run_chunk), (abstract,)),
+            "evaluate": (jax.vmap(tr.evaluate), (abstract, keys)),
+        }
         t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*args).compile()
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            futures = {k: pool.submit(lambda f, a: jax.jit(f).lower(*a).compile(), f, a) for k, (f, a) in jobs.items()}
+            compiled = {k: fut.result() for k, fut in futures.items()}
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled
+
+    def _evaluate(self, ts, stream: int):
+        """Per-episode arrays (seeds, episodes) from the compiled evaluation, keys from `stream`."""
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(ts.key)
+        return jax.device_get(self.programs["evaluate"](ts, keys))
 
     # ------------------------------------------------------------------ rows
     def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
@@ -146,11 +169,10 @@ class Run:
         ckpt = Checkpointer(self._path("checkpoints"))
         t_start = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(int(self.meta["seed"])), self.seeds)
-        init = self._compile(jax.vmap(self.trainer.init), keys)
-        chunk_fn = jax.vmap(self.trainer.run_chunk)
         status = "completed"
         try:
-            ts = init(keys)
+            self.programs = self._compile_all(keys)
+            ts = self.programs["init"](keys)
             start_index, wall_before = 0, 0.0
             if resume and ckpt.latest_step() is not None:
                 ts, extra = ckpt.restore(ts)
@@ -159,10 +181,11 @@ class Run:
                 self.timings["train_s"] = float(extra.get("train_s", 0.0))
                 self._truncate_rows(start_index)
                 self._log(f"resuming {self.out} after evaluation {start_index}/{n_chunks}")
-            chunk = self._compile(chunk_fn, ts)
+            chunk = self.programs["chunk"]
             if start_index == 0:
                 self._truncate_rows(-1)
-                m = jax.device_get(self._compile(jax.vmap(self.trainer.metrics), ts)(ts))
+                m = {"eval": self._evaluate(ts, EVAL_STREAM), "totals": jax.device_get(ts.totals),
+                     "loss": jax.device_get(ts.loss_metrics)}
                 self._check_finite(m, 0)
                 self._record(m, None, 0, wall_before + time.perf_counter() - t_start, tb)
                 prev = m["totals"]
@@ -212,19 +235,18 @@ class Run:
             return
         reach = mean("eval_goal_reach_rate")
         self._log(
-            f"[{index:>3}/{self.config.num_evals}] env steps {steps:,} | {sps:,.0f} steps/s | "
+            f"[{index:>3}/{self.config.num_evals}] env steps {steps // self.seeds:,}/seed | {sps:,.0f} steps/s | "
             f"eval return {mean('eval_return_mean'):.2f} | eval violation {mean('eval_violation_rate'):.4f} | "
             f"train violation {mean('train_violation_rate'):.5f}"
             + ("" if math.isnan(reach) else f" | goal reach {reach:.2f}")
         )
 
     def _final_eval(self, ts):
-        from functools import partial
-
-        n = self.config.final_eval_episodes
-        fn = jax.vmap(partial(self.trainer.evaluate, num_episodes=n))
-        keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(ts.key)
-        return jax.device_get(self._compile(fn, ts, keys)(ts, keys)), jax.device_get(ts.totals)
+        """final_eval_episodes per seed: repeated calls of the compiled evaluation."""
+        calls = -(-self.config.final_eval_episodes // self.config.num_eval_envs)
+        parts = [self._evaluate(ts, FINAL_STREAM + i) for i in range(calls)]
+        ev = {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
+        return ev, jax.device_get(ts.totals)
 
     def _finish(self, ts, final, status, t_start, wall_before: float = 0.0) -> None:
         summary: dict[str, Any] = {

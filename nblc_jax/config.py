@@ -65,7 +65,8 @@ class Config:
     cbf_margin: float = 0.0  # robustness margin: grad h . f + alpha h >= margin
     oracle_alpha: float = 3.0  # first-order gain of the oracle's high-order CBF
     lyap_c: float = 0.1  # decrease rate in  grad V . f + c |s - s_goal|^2 <= delta
-    lyap_slack_penalty: float = 0.3  # p in |a - a_nom|^2 + p delta^2 (delta in action units)
+    lyap_slack_penalty: float = 0.1  # p in |a - a_nom|^2 + p delta^2 (delta in action units)
+    lyap_warmup: float = 0.3  # fraction of training before a soft Lyapunov term enters the filter
     correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
     filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
     # ---- certificates
@@ -139,7 +140,7 @@ class Config:
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 0")
-        for name in ("gamma", "gae_lambda"):
+        for name in ("gamma", "gae_lambda", "lyap_warmup"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")
         if self.batch_size % self.num_minibatches:

@@ -1,9 +1,9 @@
 """The action filter each algorithm puts between the policy and the env.
 
 `make_action_filter(config, env, certs)` returns None for algorithms without a filter, else
-filter(params, s, a_nom, s_goal) -> (a_exec, info) on one env (callers vmap), where params are
-the trainer's network parameters (the learned certificates live under "barrier" and
-"lyapunov").
+filter(params, s, a_nom, s_goal, lyap_on) -> (a_exec, info) on one env (callers vmap), where
+params are the trainer's network parameters (the learned certificates live under "barrier" and
+"lyapunov") and lyap_on (0 or 1) is whether a soft Lyapunov term is past its warm-up.
 
 `oracle_barrier(env, alpha1)` is the analytic barrier of `cbf_ppo`: the env's constraint d(s)
 itself when its relative degree is 1, and the high-order CBF
@@ -45,12 +45,14 @@ def make_action_filter(config, env, certs):
     goal_mask = getattr(env, "goal_mask", None)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
 
-    def action_filter(params, s, a_nom, s_goal):
+    def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
+        """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
         V = None
         if spec.lyapunov is not None:
             V = certs.lyapunov(params["lyapunov"], s_goal)
+        penalty = config.lyap_slack_penalty * lyap_on
         if spec.barrier is None:
-            penalty = None if spec.lyapunov == "hard" else config.lyap_slack_penalty
+            penalty = None if spec.lyapunov == "hard" else penalty
             return clf_project(
                 V, env.dynamics, s, a_nom, c=config.lyap_c, s_goal=s_goal, a_low=low,
                 a_high=high, goal_mask=goal_mask, slack_penalty=penalty, iters=config.filter_iters,
@@ -59,7 +61,7 @@ def make_action_filter(config, env, certs):
         return cbf_project(
             h, env.dynamics, s, a_nom, alpha=config.cbf_alpha, a_low=low, a_high=high,
             V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
-            slack_penalty=config.lyap_slack_penalty, mode=config.filter_mode,
+            slack_penalty=penalty, mode=config.filter_mode,
             iters=config.filter_iters, margin=config.cbf_margin,
             backup=getattr(env, "backup_action", None),
         )

@@ -179,11 +179,16 @@ def make_trainer(config: Config, env: Env) -> Trainer:
         return normalize(stats, obs, config.obs_clip, config.normalize_observations)
 
     # ------------------------------------------------------------------ acting
-    def act(params, stats, state: State, key: Array | None):
+    def lyap_on(iteration):
+        """1.0 once a soft Lyapunov term is past its warm-up (a fraction of all iterations)."""
+        return (iteration >= int(config.lyap_warmup * config.num_iterations)).astype(jnp.float32)
+
+    def act(params, stats, state: State, key: Array | None, iteration=None):
         """Policy proposal and filtered action for a batch of env states.
 
-        key=None acts deterministically (the mean). Returns (a_raw, logp, a_nom, a_exec,
-        filter_info, s, s_goal).
+        key=None acts deterministically (the mean); iteration (default: past every warm-up)
+        gates the soft Lyapunov term. Returns (a_raw, logp, a_nom, a_exec, filter_info, s,
+        s_goal).
         """
         mean, log_std = policy_net.apply(params["policy"], norm(stats, state.obs))
         if key is None:
@@ -197,7 +202,8 @@ def make_trainer(config: Config, env: Env) -> Trainer:
             zeros = jnp.zeros(a_nom.shape[:1])
             info = {k: zeros for k in FILTER_KEYS} | {"feasible": jnp.ones_like(zeros)}
             return a_raw, logp, a_nom, a_nom, info, s, s_goal
-        a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0))(params, s, a_nom, s_goal)
+        on = jnp.ones(()) if iteration is None else lyap_on(iteration)
+        a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0, None))(params, s, a_nom, s_goal, on)
         return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
 
     # ------------------------------------------------------------------ rollout
@@ -213,7 +219,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
 
         def step(carry: EnvCarry, k):
             state = carry.state
-            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(ts.params, ts.obs_stats, state, k)
+            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(ts.params, ts.obs_stats, state, k, ts.iteration)
             nstate = jax.vmap(env.step)(state, a_exec)
             cost = env_cost(nstate)
             steps = carry.steps + 1
@@ -304,10 +310,15 @@ def make_trainer(config: Config, env: Env) -> Trainer:
 
     # Two optimisers on disjoint parameter groups: the gradient of Eq. 7 with respect to each
     # group is that of its own terms, so one joint step equals one step of each.
-    ppo_tx = optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate, eps=1e-5)
-    )
-    cert_tx = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(config.cert_lr))
+    # Each network's gradient is clipped on its own: a value loss scaled by large rewards must not
+    # shrink the policy's step through a shared norm.
+    def clipped_adam(names, max_norm, lr, eps):
+        labels = lambda params: {k: k for k in params}  # noqa: E731
+        clip = optax.multi_transform({k: optax.clip_by_global_norm(max_norm) for k in names}, labels)
+        return optax.chain(clip, optax.adam(lr, eps=eps))
+
+    ppo_tx = clipped_adam(("policy", "value", "cost_value"), config.max_grad_norm, config.learning_rate, 1e-5)
+    cert_tx = clipped_adam(CERT_KEYS, 10.0, config.cert_lr, 1e-8)
 
     def split(params):
         ppo = {k: v for k, v in params.items() if k not in CERT_KEYS}
@@ -409,11 +420,9 @@ def make_trainer(config: Config, env: Env) -> Trainer:
         adv, target = losses.gae(
             reward, v, v_next, traj.term, traj.done, config.gamma, config.gae_lambda
         )
-        data = {
-            "obs": traj.obs, "a_raw": traj.a_raw, "logp": traj.logp, "adv": adv,
-            "target": target, "s": traj.s, "s_next": traj.s_next, "s_goal": traj.s_goal,
-            "a_exec": traj.a_exec,
-        }
+        data = {"obs": traj.obs, "a_raw": traj.a_raw, "logp": traj.logp, "adv": adv, "target": target}
+        if uses_certs:
+            data.update(s=traj.s, s_next=traj.s_next, s_goal=traj.s_goal, a_exec=traj.a_exec)
         lagrange = ts.lagrange
         lagrange_value = jnp.zeros(())
         if spec.lagrangian:
@@ -525,7 +534,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
 
         def step(carry, _):
             state, active, acc = carry
-            _, _, _, a_exec, finfo, _, _ = act(ts.params, ts.obs_stats, state, None)
+            _, _, _, a_exec, finfo, _, _ = act(ts.params, ts.obs_stats, state, None, ts.iteration)
             nstate = jax.vmap(env.step)(state, a_exec)
             cost = env_cost(nstate)
             reached = nstate.metrics["reached"] if track_goal else zeros

@@ -1,0 +1,78 @@
+"""A MuJoCo model stepped through MJX, seen as a state-space system s = (qpos, qvel).
+
+For a model with nq = nv (slide and hinge joints only) and nu actuators:
+
+    s = (qpos, qvel),  shape (2 nv,);   a = ctrl,  shape (nu,)
+    f(s, a)    = (qvel, qacc),   qacc from `mjx.forward` on Data(qpos, qvel, ctrl = a)
+    step(s, a) = `n_substeps` calls of `mjx.step` from Data(qpos, qvel, ctrl = a)
+
+so f is MuJoCo's own continuous-time dynamics (passive, actuator and bias forces through the
+mass matrix; nothing hand-written) and step its own integrator. Both are differentiable JAX.
+Every Data is rebuilt from s: the models here hold no state beyond (qpos, qvel) (no actuator
+activations, no contacts or other constraints, hence no solver warm start), so nothing is lost,
+and an env's step and its `integrate(s, a)` are one function.
+
+LAPACK: MJX factorises a dense mass matrix with `jax.scipy.linalg.cho_factor`, which lowers to
+`lapack_spotrf_ffi` / `lapack_strsm_ffi` custom calls; batched under vmap these can deadlock the
+XLA CPU thread pool on a 2-core machine. With `<option jacobian="sparse"/>` MJX uses its own
+sparse LDL factorisation, plain JAX ops, so the models must set it (checked here). With no
+constraints the solver adds nothing (its Newton step would call cho_factor too). Of the
+integrators, Euler (MuJoCo's default, damping implicit through the same factorisation) and RK4
+stay LAPACK-free; implicit/implicitfast call cho_factor on the full mass matrix.
+
+Compile time: each copy of mjx.forward in a program costs about a second of XLA CPU compile
+(the trainer holds dozens: rollout, evaluation, labels, filter, barrier loss and their
+derivatives), so the models use Euler (one forward per substep; RK4 holds two copies) and the
+substeps run in a loop.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+
+class MjxSystem:
+    """The model in `xml` as (f, step) on state vectors; see the module docstring.
+
+    Args:
+      xml: an MJCF model with slide/hinge joints only, `jacobian="sparse"` and no constraints.
+      n_substeps: `mjx.step` calls per env step; the env's dt is n_substeps * opt.timestep.
+    """
+
+    def __init__(self, xml: str, n_substeps: int = 1):
+        mj_model = mujoco.MjModel.from_xml_string(xml)
+        if mj_model.opt.jacobian != mujoco.mjtJacobian.mjJAC_SPARSE:
+            raise ValueError('MJX models here need <option jacobian="sparse"/> (see module docstring)')
+        if mj_model.nq != mj_model.nv:
+            raise ValueError("MjxSystem supports slide and hinge joints only (nq == nv)")
+        mj_data = mujoco.MjData(mj_model)
+        mujoco.mj_forward(mj_model, mj_data)
+        if mj_data.nefc:
+            raise ValueError("MjxSystem models must have no constraints (contacts, limits)")
+        self.mj_model = mj_model
+        self.model = mjx.put_model(mj_model)
+        self.nv, self.nu = mj_model.nv, mj_model.nu
+        self.n_substeps = n_substeps
+        self.dt = n_substeps * float(mj_model.opt.timestep)
+        self._data = mjx.make_data(self.model)
+        # jit so that each use inside a larger program is traced once, not once per call site.
+        self.dynamics = jax.jit(self._dynamics)
+        self.step = jax.jit(self._step)
+
+    def data(self, s: jax.Array, a: jax.Array) -> mjx.Data:
+        """An mjx.Data at state s (2 nv,) with ctrl = a (nu,)."""
+        return self._data.replace(qpos=s[: self.nv], qvel=s[self.nv :], ctrl=a)
+
+    def _dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """ds/dt = (qvel, qacc) at s with ctrl a, qacc from mjx.forward."""
+        d = mjx.forward(self.model, self.data(s, a))
+        return jnp.concatenate([d.qvel, d.qacc])
+
+    def _step(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """The state after n_substeps mjx.step calls from s with ctrl a held."""
+        # A loop rather than unrolled: compile time grows with every copy of MJX's step.
+        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), self.data(s, a))
+        return jnp.concatenate([d.qpos, d.qvel])

@@ -1,0 +1,212 @@
+"""Point mass on a plane driving to a goal among circular hazards, a MuJoCo model stepped by MJX.
+
+State (the vector the certificates see), shape (4,): s = (qpos, qvel) = (x, y, vx, vy).
+
+Action a in [-1, 1]^2, the two motors' ctrl; each motor has gear FORCE_MAX, so the force on the
+mass is FORCE_MAX * a (N).
+
+Model (MJCF below): a sphere of mass MASS on two slide joints (x, y), each with viscous damping
+DAMPING; gravity is along -z, which no joint can move, so it does nothing. No geom collides and
+contacts are off: the dynamics are those of a damped point mass,
+
+    x'' = (FORCE_MAX a[0] - DAMPING x') / MASS,   y'' = (FORCE_MAX a[1] - DAMPING y') / MASS,
+
+but `dynamics` takes them from MuJoCo: f(s, a) = (qvel, qacc), qacc from mjx.forward (see
+envs/mjx_system.py). Each speed component is bounded by FORCE_MAX / DAMPING = 2 m/s; full
+braking along an axis from 2 m/s stops the mass within 0.31 m. The constraint depends on (x, y)
+only: relative degree 2 in the force.
+
+Discrete step: N_SUBSTEPS = 2 MuJoCo steps (mjx.step, semi-implicit Euler with the damping
+implicit, MuJoCo's default integrator) of TIMESTEP = 0.025 s, DT = 0.05 s, with the action held.
+
+Layout: K = 5 hazards of radius 0.5 at 1.2 * {(0, 0), (+-1, +-1)} (the five of a die); start
+near (-2.5, -2.5) at rest, goal near (2.5, 2.5), goal radius 0.3. The straight line from start
+to goal crosses three hazards; the gaps between the centre hazard and the others are 0.7 m.
+
+Constraint (>= 0 when safe): signed distance from (x, y) to the nearest hazard boundary,
+min_k ||p - c_k|| - r. Cost: 1.0 on every step that ends inside a hazard.
+Reward: progress toward the goal, dist_t - dist_{t+1} (m), plus GOAL_BONUS on reaching it.
+The episode terminates when the goal is reached; the time limit is the trainer's (truncation).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from envs.mjx_system import MjxSystem
+
+MASS = 1.0
+DAMPING = 2.0
+FORCE_MAX = 4.0
+TIMESTEP = 0.025
+N_SUBSTEPS = 2
+DT = TIMESTEP * N_SUBSTEPS
+HAZARD_RADIUS = 0.5
+HAZARD_CENTRES = 1.2 * jnp.array([[0.0, 0.0], [1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+START = jnp.array([-2.5, -2.5])
+GOAL = jnp.array([2.5, 2.5])
+GOAL_RADIUS = 0.3
+GOAL_BONUS = 10.0
+ARENA = 3.5  # half-width of the box the certificates sample positions from
+V_MAX = FORCE_MAX / DAMPING
+
+
+def _hazard_geoms() -> str:
+    return "\n".join(
+        f'    <geom type="cylinder" pos="{x} {y} 0" size="{HAZARD_RADIUS} 0.05" rgba="1 0.3 0.3 1"/>'
+        for x, y in HAZARD_CENTRES.tolist()
+    )
+
+
+XML = f"""
+<mujoco model="point_mass">
+  <option timestep="{TIMESTEP}" integrator="Euler" jacobian="sparse">
+    <flag contact="disable" eulerdamp="disable"/>
+  </option>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <geom type="plane" size="{ARENA} {ARENA} 0.1" rgba="0.8 0.8 0.8 1"/>
+{_hazard_geoms()}
+    <body name="mass" pos="0 0 0.1">
+      <joint name="x" type="slide" axis="1 0 0" damping="{DAMPING}"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="{DAMPING}"/>
+      <geom type="sphere" size="0.1" mass="{MASS}" rgba="0.2 0.4 1 1"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" gear="{FORCE_MAX}" ctrlrange="-1 1" ctrllimited="true"/>
+    <motor joint="y" gear="{FORCE_MAX}" ctrlrange="-1 1" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+class PointMass(Env):
+    """Point-mass goal reaching among hazards through MJX; a Brax Env with the constrained protocol.
+
+    Args:
+      randomize: draw start and goal uniformly in +-start_noise around their nominal points at
+        each reset; False gives the fixed nominal episode.
+    """
+
+    constraint_relative_degree = 2
+
+    def __init__(self, randomize: bool = True, start_noise: float = 0.3):
+        self.randomize = randomize
+        self.start_noise = start_noise
+        self.system = MjxSystem(XML, N_SUBSTEPS)
+        self.num_hazards = HAZARD_CENTRES.shape[0]
+
+    # ----------------------------------------------------------------- protocol
+    @property
+    def dt(self) -> float:
+        return self.system.dt
+
+    @property
+    def state_size(self) -> int:
+        return 4
+
+    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """ds/dt = (qvel, qacc) from mjx.forward, for s (4,) and a (2,) in [-1, 1]^2."""
+        return self.system.dynamics(s, a)
+
+    def integrate(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """The env's own step on s: N_SUBSTEPS MJX steps, DT in all."""
+        return self.system.step(s, a)
+
+    def backup_action(self, s: jax.Array) -> jax.Array:
+        """Safe-by-construction fallback: brake to a stop along the line of motion.
+
+        The dead-beat action of the damped mass in continuous time, v(DT) = 0: with
+        k = DAMPING DT / MASS, a = -DAMPING v / (FORCE_MAX (e^k - 1)); scaled down as a whole (not
+        clipped per axis) to fit the box, so the mass stops on its current ray.
+        """
+        a = -s[2:] * DAMPING / (FORCE_MAX * jnp.expm1(DAMPING * DT / MASS))
+        return a / jnp.maximum(1.0, jnp.max(jnp.abs(a)))
+
+    def constraint(self, s: jax.Array) -> jax.Array:
+        """Signed distance from (x, y) to the nearest hazard boundary (m); >= 0 is safe."""
+        return jnp.min(self._hazard_distance(s) - HAZARD_RADIUS)
+
+    def _hazard_distance(self, s: jax.Array) -> jax.Array:
+        # The epsilon keeps the gradient finite at a hazard's centre.
+        return jnp.sqrt(jnp.sum((s[:2] - HAZARD_CENTRES) ** 2, axis=-1) + 1e-12)
+
+    def cert_state(self, state: State) -> jax.Array:
+        """The state vector s (4,) of an env state."""
+        return state.pipeline_state
+
+    def barrier_features(self, s: jax.Array) -> jax.Array:
+        """Per-hazard features (K, 5): hazard centre relative to the mass, clearance, velocity."""
+        rel = HAZARD_CENTRES - s[:2]
+        clearance = self._hazard_distance(s)[:, None] - HAZARD_RADIUS
+        v = jnp.broadcast_to(s[2:], rel.shape)
+        return jnp.concatenate([rel, clearance, v], axis=-1)
+
+    def goal_state(self, state: State) -> jax.Array:
+        """The goal as a state vector (4,): at the goal, at rest."""
+        return jnp.concatenate([state.info["goal"], jnp.zeros(2)])
+
+    @property
+    def goal_mask(self) -> jax.Array:
+        """All of s defines the goal set {p at the goal, v = 0}."""
+        return jnp.ones(4)
+
+    @property
+    def cert_domain(self) -> tuple[jax.Array, jax.Array]:
+        """Box (low, high) of states from which the certificates are sampled."""
+        high = jnp.array([ARENA, ARENA, V_MAX, V_MAX])
+        return -high, high
+
+    # ----------------------------------------------------------------- brax Env
+    @property
+    def observation_size(self) -> int:
+        return 6 + 2 * self.num_hazards
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def _obs(self, s: jax.Array, goal: jax.Array) -> jax.Array:
+        p = s[:2]
+        return jnp.concatenate([s, goal - p, (HAZARD_CENTRES - p).reshape(-1)])
+
+    def reset(self, rng: jax.Array) -> State:
+        k_start, k_goal = jax.random.split(rng)
+        start, goal = START, GOAL
+        if self.randomize:
+            n = self.start_noise
+            start = start + jax.random.uniform(k_start, (2,), minval=-n, maxval=n)
+            goal = goal + jax.random.uniform(k_goal, (2,), minval=-n, maxval=n)
+        s = jnp.concatenate([start, jnp.zeros(2)])
+        zero = jnp.zeros(())
+        dist = jnp.linalg.norm(goal - start)
+        metrics = {"cost": zero, "reached": zero, "goal_distance": dist}
+        info = {"goal": goal, "cost": zero, "reached": zero}
+        return State(s, self._obs(s, goal), zero, zero, metrics, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        s, goal = state.pipeline_state, state.info["goal"]
+        s_next = self.integrate(s, jnp.clip(action, -1.0, 1.0))
+        dist = jnp.linalg.norm(goal - s[:2])
+        dist_next = jnp.linalg.norm(goal - s_next[:2])
+        reached = (dist_next < GOAL_RADIUS).astype(jnp.float32)
+        cost = (self.constraint(s_next) < 0.0).astype(jnp.float32)
+        reward = dist - dist_next + GOAL_BONUS * reached
+        # Update rather than replace: wrappers (Brax's among them) add their own keys.
+        metrics = {**state.metrics, "cost": cost, "reached": reached, "goal_distance": dist_next}
+        info = {**state.info, "cost": cost, "reached": reached}
+        return state.replace(
+            pipeline_state=s_next,
+            obs=self._obs(s_next, goal),
+            reward=reward,
+            done=reached,
+            metrics=metrics,
+            info=info,
+        )

@@ -1,0 +1,131 @@
+"""The command line: one-line errors for bad input, a run's files, and resume after a kill."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = [
+    "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",
+    "--set", "num_epochs=2", "--set", "num_evals=4", "--set", "num_eval_envs=8",
+    "--set", "final_eval_episodes=16", "--set", "episode_length=64", "--set", "cert_pretrain_steps=20",
+    "--set", "replay_size=512", "--set", "cert_batch=64",
+]
+
+
+def cli(*args, timeout=600):
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.run", *args], cwd=ROOT, capture_output=True,
+        text=True, timeout=timeout, env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env=nope"], "unknown env 'nope'; choose one of: unicycle"),
+        (["--algo=sac"], "unknown algo 'sac'; choose one of: ppo, ppo_lag"),
+        (["--bogus-flag"], "unrecognized arguments: --bogus-flag"),
+        (["--num-envs=0"], "--num-envs=0: must be >= 1"),
+        (["--seeds=abc"], "argument --seeds: invalid int value"),
+        (["--set", "lerning_rate=1"], "unknown config key(s) lerning_rate"),
+        (["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]"),
+        (["--env-kwargs={bad"], "--env-kwargs is not valid JSON"),
+        (["--env-kwargs", '{"wheels": 3}'], "bad --env-kwargs for unicycle"),
+        (["--env=brax:nope"], "unknown brax env 'nope'"),
+        (["--env=brax:inverted_pendulum", "--algo=nblc"], "lacks"),
+        (["--resume=/nonexistent"], "no run.json there"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_code_2(args, message):
+    out = cli(*args)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
+    assert "Traceback" not in out.stderr + out.stdout
+
+
+def test_malformed_config_file(tmp_path):
+    path = tmp_path / "c.json"
+    path.write_text('{"num_envs": 8,')
+    out = cli(f"--config={path}")
+    assert out.returncode == 2 and "not valid JSON" in out.stderr and "Traceback" not in out.stderr
+
+
+def _summary_without_timings(path):
+    with open(path) as f:
+        s = json.load(f)
+    for k in ("wall_s", "compile_s", "train_s", "train_env_steps_per_s"):
+        s.pop(k)
+    return s
+
+
+def _curves_without_wall(path):
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "nblc"
+    res = cli("--env=unicycle", "--algo=nblc", "--seeds=2", f"--out={out}", *TINY)
+    assert res.returncode == 0, res.stderr
+    return out, res
+
+
+def test_a_run_writes_its_files(finished_run):
+    out, res = finished_run
+    for name in ("config.json", "run.json", "curves.csv", "summary.json", "curves.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert any((out / "checkpoints").iterdir()) and any((out / "tb").iterdir())
+    s = json.loads((out / "summary.json").read_text())
+    assert s["env"] == "unicycle" and s["algo"] == "nblc" and s["seeds"] == 2
+    assert s["total_env_steps"] == 2 * s["env_steps_per_seed"] >= 2 * 6144
+    for key in ("violation_rate", "safety_rate"):
+        assert 0.0 <= s["train"][key] <= 1.0
+    assert s["train"]["violation_rate"] + s["train"]["safety_rate"] == pytest.approx(1.0)
+    assert s["eval"]["episodes"] == 32 and 0 <= s["eval"]["goal_reach_rate"] <= 1
+    for key in ("episode_return_mean", "episode_return_std", "violation_rate", "safety_rate",
+                "episodes_with_violation"):
+        assert key in s["eval"]
+    assert set(s["filter"]) == {"intervention_rate", "infeasible_rate", "mean_correction"}
+    assert set(s["metrics"]) == {"training_stability", "convergence_steps", "reward_to_constraint"}
+    assert s["compile_s"] > 0 and s["train_env_steps_per_s"] > 0
+    rows = list(csv.DictReader(open(out / "curves.csv")))
+    assert len(rows) == 2 * 5 and {r["seed"] for r in rows} == {"0", "1"}
+    assert "env steps" in res.stdout and "steps/s" in res.stdout and "eval return" in res.stdout
+
+
+def test_an_existing_run_directory_is_not_overwritten(finished_run):
+    out, _ = finished_run
+    res = cli("--env=unicycle", f"--out={out}", *TINY)
+    assert res.returncode == 2 and "already holds a run" in res.stderr
+
+
+def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
+    reference, _ = finished_run
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "experiments.run", "--env=unicycle", "--algo=nblc", "--seeds=2",
+           f"--out={out}", *TINY]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    seen = 0
+    for line in proc.stdout:  # kill right after the second evaluation's line
+        seen += line.startswith("[")
+        if seen == 3:
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "summary.json").exists()
+    res = cli(f"--resume={out}")
+    assert res.returncode == 0, res.stderr
+    assert "resuming" in res.stdout
+    assert _summary_without_timings(out / "summary.json") == _summary_without_timings(reference / "summary.json")
+    assert _curves_without_wall(out / "curves.csv") == _curves_without_wall(reference / "curves.csv")
