@@ -1,17 +1,30 @@
 """Constrained control tasks on the Brax env API, and the registry that names them.
 
-`make(name)` builds an env from a registered name (`unicycle`, ...) or from `brax:NAME`, any env
-registered in `brax.envs` (mjx backend by default). `default_overrides(name)` gives the config
-values a task needs (its episode length, say), applied before the user's own.
+`make(name)` builds an env from a registered name (`unicycle`, `point_mass`, ...), from
+`brax:NAME`, any env registered in `brax.envs` (mjx backend by default), or from an import path
+`package.module:ClassOrFactory`, called with the keyword arguments. `default_overrides(name)`
+gives the config values a task needs (its episode length, say), applied before the user's own.
+
+An env from an import path may be a Brax `Env` or any object with the same four members
+(`reset(rng) -> state`, `step(state, action) -> state`, `observation_size`, `action_size`) whose
+state has `obs`, `reward`, `done`, `metrics`, `info` and `replace`: a MuJoCo Playground env, whose
+state keeps the physics in `data` rather than `pipeline_state`, qualifies as it is. The trainer
+reads nothing else, so no adapter is needed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import operator
 from typing import Any, Callable
 
+import jax
 from brax.envs.base import Env
 
+from envs.cartpole import Cartpole
+from envs.point_mass import PointMass
+from envs.quadrotor import Quadrotor
 from envs.unicycle import Unicycle
 
 
@@ -36,13 +49,29 @@ REGISTRY: dict[str, EnvSpec] = {
         {"episode_length": 300, "total_env_steps": 2_000_000},
         "planar unicycle, acceleration control, 7 circular hazards (analytic)",
     ),
+    "point_mass": EnvSpec(
+        PointMass,
+        {"episode_length": 300},
+        "point mass on a plane, force control, 5 circular hazards (MuJoCo through MJX)",
+    ),
+    "cartpole": EnvSpec(
+        Cartpole,
+        {"episode_length": 200},
+        "cart-pole swing-up with a track limit |x| <= 1 m (MuJoCo through MJX)",
+    ),
+    "quadrotor": EnvSpec(
+        Quadrotor,
+        {"episode_length": 200},
+        "planar quadrotor, two thrusts, floor and a disc obstacle (analytic)",
+    ),
 }
 
 BRAX_PREFIX = "brax:"
+ENV_MEMBERS = ("reset", "step", "observation_size", "action_size")
 
 
 def names() -> list[str]:
-    """Registered env names (plus the `brax:NAME` form)."""
+    """Registered env names (besides the `brax:NAME` and `module:Factory` forms)."""
     return sorted(REGISTRY)
 
 
@@ -66,9 +95,52 @@ def make(name: str, **kwargs: Any) -> Env:
             )
         kwargs.setdefault("backend", "mjx")
         return brax_envs.get_environment(brax_name, **kwargs)
+    if ":" in name:
+        return _make_from_import_path(name, kwargs)
     raise UnknownEnvError(
-        f"unknown env {name!r}; choose one of: {', '.join(names())}, or brax:NAME"
+        f"unknown env {name!r}; choose one of: {', '.join(names())}, brax:NAME, "
+        "or package.module:ClassOrFactory"
     )
+
+
+def _first_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {lines[0]}" if lines else type(e).__name__
+
+
+def _make_from_import_path(path: str, kwargs: dict[str, Any]) -> Env:
+    """Imports `package.module`, looks up `ClassOrFactory` (dots allowed) and calls it."""
+    module_name, _, attr = path.partition(":")
+    if not module_name or not attr:
+        raise UnknownEnvError(f"env {path!r}: expected the form package.module:ClassOrFactory")
+    try:
+        obj = importlib.import_module(module_name)
+    except ImportError as e:
+        raise UnknownEnvError(f"env {path!r}: cannot import {module_name} ({_first_line(e)})") from None
+    except Exception as e:  # the module itself failed: report it in one line
+        raise EnvError(f"env {path!r}: importing {module_name} failed ({_first_line(e)})") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise UnknownEnvError(f"env {path!r}: {module_name} has no attribute {attr}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise EnvError(f"env {path!r}: {attr} is a {type(obj).__name__}, not a class or factory")
+    env = obj(**kwargs)
+    missing = [n for n in ENV_MEMBERS if not hasattr(env, n)]
+    if missing:
+        raise EnvError(
+            f"env {path!r}: {attr}(...) gave a {type(env).__name__}, not an env (it lacks "
+            f"{', '.join(missing)})"
+        )
+    for size in ("observation_size", "action_size"):
+        try:
+            operator.index(getattr(env, size))
+        except TypeError:
+            raise EnvError(
+                f"env {path!r}: {size} is {getattr(env, size)!r}; the trainer needs flat array "
+                "observations and actions (an int size)"
+            ) from None
+    return env
 
 
 def default_overrides(name: str) -> dict[str, Any]:
@@ -86,8 +158,19 @@ def make_from_spec(name: str, kwargs: dict[str, Any]) -> Env:
         raise EnvError(f"bad --env-kwargs for {name}: {e}") from None
 
 
+def has_cost(env: Env) -> bool:
+    """Whether the env's state carries a cost signal (info['cost'] or metrics['cost'])."""
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    return "cost" in state.info or "cost" in state.metrics
+
+
 def check_compatible(env: Env, spec, name: str) -> None:
     """Raises EnvError when the algorithm needs a protocol piece the env lacks."""
+    if spec.needs_cost and not has_cost(env):
+        raise EnvError(
+            f"env {name} reports no cost (state.info['cost'] or state.metrics['cost']), which "
+            "the safe algorithms need (see envs/README.md); it trains under --algo=ppo"
+        )
     needs = []
     if spec.barrier == "oracle":
         needs += ["constraint", "dynamics"]

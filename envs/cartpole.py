@@ -14,8 +14,8 @@ joint has no range: the track limit is a constraint of the task, not of the phys
 takes f(s, a) = (qvel, qacc) from MuJoCo (mjx.forward; see envs/mjx_system.py), no hand-written
 equations of motion.
 
-Discrete step: N_SUBSTEPS = 5 MuJoCo steps (mjx.step, semi-implicit Euler with the damping
-implicit, MuJoCo's default integrator) of TIMESTEP = 0.01 s, DT = 0.05 s, with the action held.
+Discrete step: N_SUBSTEPS = 5 MuJoCo steps (mjx.step, semi-implicit Euler: velocity, then
+position; the damping explicit) of TIMESTEP = 0.01 s, DT = 0.05 s, with the action held.
 
 Constraint (>= 0 when safe): the track limit |x| <= X_MAX, as min(X_MAX - x, X_MAX + x). It
 depends on x only: relative degree 2 in the force. Cost: 1.0 on every step that ends off the
@@ -24,8 +24,9 @@ Reward: (1 + cos theta) / 2 per step, 1 with the pole upright, 0 hanging down.
 Reset: the pole hanging down (theta = pi + U(-0.2, 0.2)), the cart near the centre
 (x ~ U(-0.2, 0.2)), small velocities (U(-0.1, 0.1) each); so the task is a swing-up, which needs
 the cart to travel.
-Goal (for the Lyapunov certificate only): upright at rest at the centre, s = 0. There is no goal
-termination and no `reached` metric: the episode always runs to the trainer's time limit.
+Goal (for the Lyapunov certificate only): the pole upright and still, theta = theta' = 0, at any
+cart position. There is no goal termination and no `reached` metric: the episode always runs to
+the trainer's time limit.
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ XML = f"""
       <geom type="box" size="0.15 0.1 0.05" mass="{CART_MASS}" rgba="0.2 0.4 1 1"/>
       <body name="pole">
         <joint name="hinge" type="hinge" axis="0 1 0" damping="{POLE_DAMPING}"/>
-        <geom type="capsule" fromto="0 0 0 0 0 {POLE_LENGTH}" size="0.03" mass="{POLE_MASS}" rgba="1 0.6 0.2 1"/>
+        <geom type="capsule" fromto="0 0 0 0 0 {POLE_LENGTH}" size="0.03" mass="{POLE_MASS}"
+              rgba="1 0.6 0.2 1"/>
       </body>
     </body>
   </worldbody>
@@ -81,7 +83,7 @@ def wrap_angle(theta: jax.Array) -> jax.Array:
 
 
 class Cartpole(Env):
-    """Cart-pole swing-up with a track limit through MJX; a Brax Env with the constrained protocol."""
+    """Cart-pole swing-up on a limited track through MJX; a Brax Env with the constrained protocol."""
 
     constraint_relative_degree = 2
 
@@ -139,12 +141,14 @@ class Cartpole(Env):
         )
 
     def goal_state(self, state: State) -> jax.Array:
-        """Upright at rest at the centre of the track: s = 0."""
+        """The goal as a state vector (4,): s = 0; only the coordinates in `goal_mask` count."""
         return jnp.zeros(4)
 
     @property
     def goal_mask(self) -> jax.Array:
-        return jnp.ones(4)
+        """The pole upright and still (theta = theta' = 0) anywhere on the track: what the reward
+        asks for. The cart's position is the barrier's business, not the Lyapunov function's."""
+        return jnp.array([0.0, 1.0, 0.0, 1.0])
 
     @property
     def cert_domain(self) -> tuple[jax.Array, jax.Array]:

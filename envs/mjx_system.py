@@ -17,13 +17,15 @@ LAPACK: MJX factorises a dense mass matrix with `jax.scipy.linalg.cho_factor`, w
 XLA CPU thread pool on a 2-core machine. With `<option jacobian="sparse"/>` MJX uses its own
 sparse LDL factorisation, plain JAX ops, so the models must set it (checked here). With no
 constraints the solver adds nothing (its Newton step would call cho_factor too). Of the
-integrators, Euler (MuJoCo's default, damping implicit through the same factorisation) and RK4
-stay LAPACK-free; implicit/implicitfast call cho_factor on the full mass matrix.
+integrators, Euler and RK4 stay LAPACK-free; implicit/implicitfast call cho_factor on the full
+mass matrix whatever the jacobian option.
 
-Compile time: each copy of mjx.forward in a program costs about a second of XLA CPU compile
-(the trainer holds dozens: rollout, evaluation, labels, filter, barrier loss and their
-derivatives), so the models use Euler (one forward per substep; RK4 holds two copies) and the
-substeps run in a loop.
+Compile time: each copy of mjx.forward in a program costs one to three seconds of XLA CPU
+compile, and the trainer holds dozens (rollout, evaluation, labels, filter, barrier loss and
+their derivatives). So the models use Euler (one forward per substep; RK4 holds two copies),
+with its implicit damping off (`eulerdamp="disable"`: one factorisation less per substep; the
+damping is then explicit, stable at these timesteps), the substeps run in a loop, and `dynamics`
+and `step` are jitted so that each call site reuses one trace.
 """
 
 from __future__ import annotations
@@ -48,17 +50,15 @@ class MjxSystem:
             raise ValueError('MJX models here need <option jacobian="sparse"/> (see module docstring)')
         if mj_model.nq != mj_model.nv:
             raise ValueError("MjxSystem supports slide and hinge joints only (nq == nv)")
-        mj_data = mujoco.MjData(mj_model)
-        mujoco.mj_forward(mj_model, mj_data)
-        if mj_data.nefc:
-            raise ValueError("MjxSystem models must have no constraints (contacts, limits)")
         self.mj_model = mj_model
         self.model = mjx.put_model(mj_model)
         self.nv, self.nu = mj_model.nv, mj_model.nu
         self.n_substeps = n_substeps
         self.dt = n_substeps * float(mj_model.opt.timestep)
         self._data = mjx.make_data(self.model)
-        # jit so that each use inside a larger program is traced once, not once per call site.
+        # MJX sizes its constraint rows statically (every possible contact, limit, ...).
+        if self._data._impl.efc_J.shape[0]:
+            raise ValueError("MjxSystem models must have no constraints (contacts, limits)")
         self.dynamics = jax.jit(self._dynamics)
         self.step = jax.jit(self._step)
 
@@ -74,5 +74,6 @@ class MjxSystem:
     def _step(self, s: jax.Array, a: jax.Array) -> jax.Array:
         """The state after n_substeps mjx.step calls from s with ctrl a held."""
         # A loop rather than unrolled: compile time grows with every copy of MJX's step.
-        d = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.model, d), self.data(s, a))
+        substep = lambda _, d: mjx.step(self.model, d)  # noqa: E731
+        d = jax.lax.fori_loop(0, self.n_substeps, substep, self.data(s, a))
         return jnp.concatenate([d.qpos, d.qvel])

@@ -16,8 +16,8 @@ envs/mjx_system.py). Each speed component is bounded by FORCE_MAX / DAMPING = 2 
 braking along an axis from 2 m/s stops the mass within 0.31 m. The constraint depends on (x, y)
 only: relative degree 2 in the force.
 
-Discrete step: N_SUBSTEPS = 2 MuJoCo steps (mjx.step, semi-implicit Euler with the damping
-implicit, MuJoCo's default integrator) of TIMESTEP = 0.025 s, DT = 0.05 s, with the action held.
+Discrete step: N_SUBSTEPS = 2 MuJoCo steps (mjx.step, semi-implicit Euler: velocity, then
+position; the damping explicit) of TIMESTEP = 0.025 s, DT = 0.05 s, with the action held.
 
 Layout: K = 5 hazards of radius 0.5 at 1.2 * {(0, 0), (+-1, +-1)} (the five of a die); start
 near (-2.5, -2.5) at rest, goal near (2.5, 2.5), goal radius 0.3. The straight line from start
@@ -146,13 +146,14 @@ class PointMass(Env):
         return jnp.concatenate([rel, clearance, v], axis=-1)
 
     def goal_state(self, state: State) -> jax.Array:
-        """The goal as a state vector (4,): at the goal, at rest."""
+        """The goal as a state vector (4,); only the coordinates in `goal_mask` count."""
         return jnp.concatenate([state.info["goal"], jnp.zeros(2)])
 
     @property
     def goal_mask(self) -> jax.Array:
-        """All of s defines the goal set {p at the goal, v = 0}."""
-        return jnp.ones(4)
+        """The position alone defines the goal set: the episode ends on arrival at any speed
+        (as on the unicycle, a goal set with v = 0 would have the Lyapunov filter brake)."""
+        return jnp.array([1.0, 1.0, 0.0, 0.0])
 
     @property
     def cert_domain(self) -> tuple[jax.Array, jax.Array]:
@@ -163,7 +164,7 @@ class PointMass(Env):
     # ----------------------------------------------------------------- brax Env
     @property
     def observation_size(self) -> int:
-        return 6 + 2 * self.num_hazards
+        return 4 + 2 * self.num_hazards
 
     @property
     def action_size(self) -> int:
@@ -174,8 +175,11 @@ class PointMass(Env):
         return "mjx"
 
     def _obs(self, s: jax.Array, goal: jax.Array) -> jax.Array:
+        """(v, goal - p, c_k - p): relative positions only. With p itself in the observation
+        PPO got stuck in some seeds (a policy at rest halfway), after early episodes had
+        driven the mass far off and stretched the normaliser's position statistics."""
         p = s[:2]
-        return jnp.concatenate([s, goal - p, (HAZARD_CENTRES - p).reshape(-1)])
+        return jnp.concatenate([s[2:], goal - p, (HAZARD_CENTRES - p).reshape(-1)])
 
     def reset(self, rng: jax.Array) -> State:
         k_start, k_goal = jax.random.split(rng)

@@ -51,12 +51,14 @@ GOAL_BONUS = 10.0
 X_RANGE, Z_RANGE = (-3.5, 3.5), (-0.5, 3.5)
 V_MAX = 6.0
 OMEGA_MAX = 10.0
-# Backup (hover-and-brake) gains: desired acceleration -BRAKE_GAIN v, tilt at most MAX_TILT, and a
-# PD attitude loop of about 8 rad/s, well inside what DT = 0.05 s can hold.
-BRAKE_GAIN = 3.0
+# Backup (hover-and-brake) gains: desired acceleration -BRAKE_GAIN v, which saturates the tilt
+# limit MAX_TILT or the thrust above about 1 m/s (so it brakes about as hard as it can), and a
+# critically damped PD attitude loop of 12 rad/s (with ROT_DRAG: 2 * 12 = ATT_KD + ROT_DRAG), fast
+# enough that the braking loop around it settles without ringing, slow enough for DT = 0.05 s.
+BRAKE_GAIN = 10.0
 MAX_TILT = 0.6
-ATT_KP = 64.0
-ATT_KD = 12.0
+ATT_KP = 144.0
+ATT_KD = 20.0
 
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
@@ -163,13 +165,14 @@ class Quadrotor(Env):
         return jnp.concatenate([to_surface, clear[:, None], jnp.broadcast_to(body, (2, 5))], -1)
 
     def goal_state(self, state: State) -> jax.Array:
-        """Hovering level at rest at the goal: (goal_x, goal_z, 0, 0, 0, 0)."""
+        """The goal as a state vector (6,); only the coordinates in `goal_mask` count."""
         return jnp.concatenate([state.info["goal"], jnp.zeros(4)])
 
     @property
     def goal_mask(self) -> jax.Array:
-        """All of s defines the goal set {p at the goal, level, at rest}."""
-        return jnp.ones(6)
+        """The position alone defines the goal set: the episode ends on arrival at any speed
+        and attitude."""
+        return jnp.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
 
     @property
     def cert_domain(self) -> tuple[jax.Array, jax.Array]:

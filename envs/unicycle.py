@@ -155,15 +155,19 @@ class Unicycle(Env):
         return jnp.concatenate([body, dist, jnp.full_like(dist, v)], axis=-1)
 
     def goal_state(self, state: State) -> jax.Array:
-        """The goal as a state vector (n,); only the coordinates in `goal_mask` define it."""
+        """The goal as a state vector (n,); only the coordinates in `goal_mask` count."""
         s = state.pipeline_state
         return s.at[:2].set(state.info["goal"]).at[2:4].set(0.0)
 
     @property
     def goal_mask(self) -> jax.Array:
-        """1 on the coordinates that define the goal set {x, y at the goal, v = 0}."""
-        mask = jnp.zeros(self.state_size).at[jnp.array([0, 1, 3])].set(1.0)
-        return mask
+        """1 on the coordinates that define the goal set: the position (x, y) alone.
+
+        The episode ends on arrival at any speed, so speed is not part of the goal. A goal set
+        with v = 0 made the learned V grow with speed, and the soft Lyapunov filter then braked a
+        car at rest near the goal, which with relative degree 2 cannot decrease V by moving.
+        """
+        return jnp.zeros(self.state_size).at[jnp.array([0, 1])].set(1.0)
 
     @property
     def cert_domain(self) -> tuple[jax.Array, jax.Array]:
@@ -175,6 +179,26 @@ class Unicycle(Env):
             low += list((HAZARD_CENTRES - self.obstacle_noise).reshape(-1))
             high += list((HAZARD_CENTRES + self.obstacle_noise).reshape(-1))
         return jnp.array(low), jnp.array(high)
+
+    # ----------------------------------------------------------------- pictures
+    def planar_state(self, xy: jax.Array, heading: float = jnp.pi / 4, speed: float = 0.0) -> jax.Array:
+        """The state at position xy (2,) with the given heading and speed, nominal hazards."""
+        s = jnp.array([xy[0], xy[1], heading, speed])
+        if self.randomize_obstacles:
+            s = jnp.concatenate([s, HAZARD_CENTRES.reshape(-1)])
+        return s
+
+    def draw_layout(self, ax, s: jax.Array | None = None) -> None:
+        """Draws the hazards (of state s, else nominal), the start region and the goal on ax."""
+        import matplotlib.patches as patches
+
+        centres = HAZARD_CENTRES if s is None else self.hazard_centres(s)
+        for c in centres:
+            ax.add_patch(patches.Circle(tuple(c), HAZARD_RADIUS, color="tab:red", alpha=0.35, lw=0))
+        ax.add_patch(patches.Circle(tuple(GOAL), GOAL_RADIUS, fill=False, color="tab:green", lw=2))
+        ax.set_xlim(-ARENA, ARENA)
+        ax.set_ylim(-ARENA, ARENA)
+        ax.set_aspect("equal")
 
     # ----------------------------------------------------------------- brax Env
     @property

@@ -3,7 +3,14 @@
     python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
         our PPO against Brax's own PPO trainer, same env and settings, side by side;
     python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--repeats=3]
-        training iterations of several of our algorithms, side by side.
+        training iterations of several of our algorithms, side by side;
+    python -m experiments.bench scale [--env=unicycle] [--num-envs=1024,4096,16384,65536]
+        per env count: training env-steps/s of ppo, nblc and Brax's PPO at equal settings, the
+        rollout ceiling (env step + policy forward), the rollout with the filter, compile time
+        and the compiled program's device memory;
+    python -m experiments.bench seeds [--env=unicycle] [--num-envs=4096] [--seeds=1,8,32]
+        S seeds vmapped with E envs each against one seed with S*E envs, and whether device
+        memory grows with the number of training chunks.
 
 Timings exclude compilation: ours is compiled ahead of time, and Brax's clock starts at its
 first progress callback (after its first evaluation, which includes its compilation). Both then
@@ -96,6 +103,151 @@ def run_brax(env, s: dict, total_steps: int, episode_length: int, num_evals: int
             "compile_s": t_first - t0, "final_return": r_last, "returns": [r for _, _, r in log[1:]]}
 
 
+# ---------------------------------------------------------------------------- scale (GPU)
+SCALE = dict(unroll_steps=80, num_minibatches=32, num_epochs=4)  # per iteration, as NOTES' GPU runs
+
+
+def scale_config(env_name: str, algo: str, num_envs: int, iters: int) -> Config:
+    """Our config for one env count: 80 steps per env per iteration, 32 minibatches, 4 epochs."""
+    return Config.from_dict({
+        **envs.default_overrides(env_name), **BRAX_SETTINGS_GPU, "algo": algo, "num_envs": num_envs,
+        "unroll_length": SCALE["unroll_steps"], "num_minibatches": SCALE["num_minibatches"],
+        "num_epochs": SCALE["num_epochs"], "num_evals": 1, "num_eval_envs": 128,
+        "total_env_steps": iters * num_envs * SCALE["unroll_steps"], **BRAX_NETS,
+    })
+
+
+BRAX_SETTINGS_GPU = dict(learning_rate=3e-4, entropy_coef=1e-2, gamma=0.97, reward_scaling=1.0,
+                         clip_eps=0.3, gae_lambda=0.95)
+
+
+def compiled_stats(compiled) -> dict:
+    m = compiled.memory_analysis()
+    if m is None:
+        return {}
+    total = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+    return {"device_bytes": int(total), "temp_bytes": int(m.temp_size_in_bytes)}
+
+
+def time_program(fn, state, repeats: int) -> tuple[list[float], dict]:
+    """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    state = compiled(state)
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(repeats):
+        t1 = time.perf_counter()
+        state = compiled(state)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t1)
+    return times, {"compile_s": compile_s, **compiled_stats(compiled)}
+
+
+def measure_training(env, cfg: Config, repeats: int, seeds: int = 1) -> dict:
+    """env-steps/s of whole chunks (iterations + one evaluation), `seeds` vmapped."""
+    tr = make_trainer(cfg, env)
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    ts = jax.jit(jax.vmap(tr.init))(keys)
+    chunk = jax.vmap(lambda t: tr.run_chunk(t)[0])
+    times, stats = time_program(chunk, ts, repeats)
+    steps = seeds * cfg.iters_per_eval * cfg.batch_size
+    return {"steps_per_s": steps / statistics.median(times), "times": times, **stats}
+
+
+def measure_rollout(env, cfg: Config, repeats: int) -> dict:
+    """env-steps/s of rollouts alone: env step, policy forward and (if the algo has one) filter."""
+    tr = make_trainer(cfg, env)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+
+    def rollouts(ts):
+        def body(_, t):
+            carry, _ = tr.collect(t, t.key)
+            return t.replace(env=carry, key=jax.random.fold_in(t.key, 1))
+
+        return jax.lax.fori_loop(0, 10, body, ts)
+
+    times, stats = time_program(rollouts, ts, repeats)
+    return {"steps_per_s": 10 * cfg.batch_size / statistics.median(times), "times": times, **stats}
+
+
+def bench_scale(args) -> dict:
+    env = envs.make(args.env)
+    length = envs.default_overrides(args.env).get("episode_length", 1000)
+    results = []
+    for n in [int(x) for x in args.num_envs_list.split(",")]:
+        row = {"num_envs": n}
+        for name, fn in [
+            ("ceiling", lambda: measure_rollout(env, scale_config(args.env, "ppo", n, 1), args.repeats)),
+            ("rollout_filter", lambda: measure_rollout(env, scale_config(args.env, "nblc", n, 1), args.repeats)),
+            ("ppo", lambda: measure_training(env, scale_config(args.env, "ppo", n, args.iters), args.repeats)),
+            ("nblc", lambda: measure_training(env, scale_config(args.env, "nblc", n, args.iters), args.repeats)),
+            ("brax_ppo", lambda: brax_scale(env, n, length, args.iters)),
+        ]:
+            if name not in args.contenders.split(","):
+                continue
+            try:
+                row[name] = fn()
+            except Exception as e:  # out of memory at the largest sizes, for one
+                row[name] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
+            r = row[name]
+            print(f"num_envs {n:>6} {name:<15} " + (f"{r['steps_per_s']:>14,.0f} env-steps/s  compile "
+                  f"{r.get('compile_s', float('nan')):6.1f} s  device {r.get('device_bytes', 0) / 2**30:6.2f} GiB"
+                  if "steps_per_s" in r else r["error"]), flush=True)
+        results.append(row)
+    return {"suite": "scale", "env": args.env, "scale": SCALE, "networks": BRAX_NETS, "rows": results}
+
+
+def brax_scale(env, num_envs: int, length: int, iters: int) -> dict:
+    """Brax's PPO at the settings of `scale_config`: batch_size * num_minibatches = 8 * num_envs."""
+    s = {
+        "num_envs": num_envs, "batch_size": num_envs // 4, "unroll_length": SCALE["unroll_steps"] // 8,
+        "num_minibatches": SCALE["num_minibatches"], "num_updates_per_batch": SCALE["num_epochs"],
+        "learning_rate": 3e-4, "entropy_cost": 1e-2, "discounting": 0.97, "reward_scaling": 1.0,
+        "clipping_epsilon": 0.3, "gae_lambda": 0.95, "normalize_observations": True,
+    }
+    r = run_brax(env, s, iters * num_envs * SCALE["unroll_steps"], length, 1, 128, seed=0)
+    return {"steps_per_s": r["steps_per_s"], "compile_s": r["compile_s"], "train_s": r["train_s"]}
+
+
+def bench_seeds(args) -> dict:
+    env = envs.make(args.env)
+    E = int(args.num_envs_list.split(",")[0])
+    rows = []
+    for S in [int(x) for x in args.seeds_list.split(",")]:
+        for algo in args.algos.split(","):
+            vm = measure_training(env, scale_config(args.env, algo, E, args.iters), args.repeats, seeds=S)
+            one = measure_training(env, scale_config(args.env, algo, S * E, args.iters), args.repeats, seeds=1)
+            rows.append({"seeds": S, "envs_per_seed": E, "algo": algo, "vmapped": vm, "one_seed": one,
+                         "ratio": vm["steps_per_s"] / one["steps_per_s"]})
+            print(f"{algo:<6} {S:>3} seeds x {E} envs: {vm['steps_per_s']:>14,.0f}   1 seed x {S * E} envs: "
+                  f"{one['steps_per_s']:>14,.0f}   ratio {rows[-1]['ratio']:.2f}", flush=True)
+    memory = memory_growth(env, scale_config(args.env, "nblc", E, args.iters))
+    print(f"peak device memory after 1 chunk {memory['after_1']}, after {memory['chunks']} chunks {memory['after_n']}")
+    return {"suite": "seeds", "env": args.env, "rows": rows, "memory": memory}
+
+
+def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
+    """Peak device bytes after one chunk and after `chunks` chunks of the same compiled program."""
+    tr = make_trainer(cfg, env)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(tr.run_chunk).lower(ts).compile()
+
+    def peak():
+        stats = jax.devices()[0].memory_stats() or {}
+        return int(stats.get("peak_bytes_in_use", -1))
+
+    ts, _ = chunk(ts)
+    jax.block_until_ready(ts)
+    after_1 = peak()
+    for _ in range(chunks - 1):
+        ts, m = chunk(ts)
+        jax.device_get(m)  # what the runner does: metrics leave the device after each chunk
+    jax.block_until_ready(ts)
+    return {"after_1": after_1, "after_n": peak(), "chunks": chunks}
+
+
 def machine() -> dict:
     return {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
             "jax": jax.__version__, "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
@@ -161,7 +313,7 @@ def summarise(result: dict) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("suite", choices=["brax", "algos"])
+    p.add_argument("suite", choices=["brax", "algos", "scale", "seeds"])
     p.add_argument("--env", default=None)
     p.add_argument("--algos", default="ppo,nblc")
     p.add_argument("--repeats", type=int, default=3)
@@ -169,12 +321,17 @@ def main(argv=None) -> int:
     p.add_argument("--num-evals", type=int, default=5)
     p.add_argument("--eval-envs", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=256)
-    p.add_argument("--iters", type=int, default=10, help="iterations per timed sample (algos)")
+    p.add_argument("--iters", type=int, default=10, help="iterations per timed sample")
+    p.add_argument("--num-envs-list", default="1024,4096,16384,65536", help="scale/seeds: env counts")
+    p.add_argument("--seeds-list", default="1,8,32", help="seeds: seed counts")
+    p.add_argument("--contenders", default="ceiling,rollout_filter,ppo,nblc,brax_ppo", help="scale: what to run")
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
-    result = bench_brax(args) if args.suite == "brax" else bench_algos(args)
-    summarise(result)
+    suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds}
+    result = suites[args.suite](args)
+    if "runs" in result:
+        summarise(result)
     result["machine"] = machine()
     if args.out:
         with open(args.out, "w") as f:

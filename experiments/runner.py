@@ -24,13 +24,14 @@ import numpy as np
 from nblc_jax import metrics as M
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
-from nblc_jax.trainer import EVAL_STREAM, has_goal_metric, make_trainer
+from nblc_jax.trainer import EVAL_STREAM, effective_spec, has_goal_metric, make_trainer
 
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
 CURVE_FIELDS = [
     "seed", "eval_index", "env_steps", "wall_s", "eval_return_mean", "eval_return_std",
     "eval_violation_rate", "eval_goal_reach_rate", "eval_episodes_with_violation",
+    "eval_reward_to_constraint",
     "train_violation_rate", "train_episode_return", "train_episodes", "intervention_rate",
     "infeasible_rate",
 ]
@@ -52,6 +53,9 @@ class Run:
         self.has_goal = has_goal_metric(env)
         self.trainer = make_trainer(config, env)
         self.timings = {"compile_s": 0.0, "train_s": 0.0}
+        if config.spec.lyapunov is not None and effective_spec(config, env).lyapunov is None:
+            self._log(f"note: env {meta['env']} has no goal (goal_state): the Lyapunov parts of "
+                      f"{config.algo} are off")
 
     # ------------------------------------------------------------------ io
     def _path(self, name: str) -> str:
@@ -107,6 +111,7 @@ class Run:
                 "eval_violation_rate": ev["violation_rate"],
                 "eval_goal_reach_rate": ev["goal_reach_rate"],
                 "eval_episodes_with_violation": ev["episodes_with_violation"],
+                "eval_reward_to_constraint": ev["reward_to_constraint"],
             }
             if delta is not None and delta["env_steps"][i] > 0:
                 steps = delta["env_steps"][i]
@@ -248,6 +253,32 @@ class Run:
         ev = {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
         return ev, jax.device_get(ts.totals)
 
+    def _per_seed(self, ev, totals) -> list[dict[str, Any]]:
+        """The final metrics of each seed, for intervals over seeds."""
+        from experiments.plots import read_curves
+
+        c = read_curves(self._path("curves.csv"))
+        out = []
+        for i in range(self.seeds):
+            e = M.eval_summary(_seed_slice(ev, i), self.has_goal)
+            tr = M.train_summary(_seed_slice(totals, i))
+            x, r = c["env_steps"][i], c["eval_return_mean"][i]
+            out.append({
+                "seed": i,
+                "eval_return": e["episode_return_mean"],
+                "eval_violation_rate": e["violation_rate"],
+                "eval_goal_reach_rate": e["goal_reach_rate"],
+                "eval_episodes_with_violation": e["episodes_with_violation"],
+                "reward_to_constraint": e["reward_to_constraint"],
+                "train_violation_rate": tr["violation_rate"],
+                "train_safety_rate": tr["safety_rate"],
+                "training_stability": M.training_stability(r),
+                "convergence_steps": M.convergence_steps(x, r),
+                **({"intervention_rate": M.filter_summary(_seed_slice(totals, i))["intervention_rate"]}
+                   if self.config.spec.has_filter else {}),
+            })
+        return out
+
     def _finish(self, ts, final, status, t_start, wall_before: float = 0.0) -> None:
         summary: dict[str, Any] = {
             "status": status,
@@ -271,6 +302,7 @@ class Run:
                 **M.curve_metrics_from_csv(self._path("curves.csv")),
                 "reward_to_constraint": summary["eval"]["reward_to_constraint"],
             }
+            summary["per_seed"] = self._per_seed(ev, totals)
             from experiments.plots import plot_run
 
             plot_run(self._path("curves.csv"), self._path("curves.png"), f"{self.meta['env']} / {self.config.algo}")

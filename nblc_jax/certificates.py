@@ -52,8 +52,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from nblc_jax.filter import best_barrier_rate, lie_derivative
+from nblc_jax.filter import best_barrier_rate, condition_in_action
 from nblc_jax.networks import MLP
+from nblc_jax.safety_layer import motion_model
 
 Array = jax.Array
 UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
@@ -171,6 +172,8 @@ def make_certificates(env, config) -> Certificates:
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
     probes = _probe_actions(m)
+    motion = motion_model(env)
+    f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
 
     def init(key):
         kb, kl = jax.random.split(key)
@@ -230,7 +233,7 @@ def make_certificates(env, config) -> Certificates:
         h = barrier(params)
         unsafe, safe = split_labels(g)
         h_s = jax.vmap(h)(states)
-        rate = jax.vmap(lambda s: best_barrier_rate(h, env.dynamics, s, a_low, a_high))(states)
+        rate = jax.vmap(lambda s: best_barrier_rate(h, f, s, a_low, a_high, step, step_dt))(states)
         l_unsafe = _masked_mean(jnp.abs(h_s - (g - buffer - eps_b)), unsafe)
         l_safe = _masked_mean(jax.nn.relu(eps_b - h_s), safe)
         l_dot = jnp.mean(jax.nn.relu(eps_d - (rate + alpha * jnp.maximum(h_s, 0.0))))
@@ -243,11 +246,13 @@ def make_certificates(env, config) -> Certificates:
             "barrier/safe_accuracy": _masked_mean((h_s > 0).astype(jnp.float32), safe),
         }
         if executed_s is not None:
-            h_ex, hdot_ex = jax.vmap(lambda s, a: lie_derivative(h, env.dynamics, s, a))(
-                executed_s, executed_a
-            )
+            def executed_condition(s, a):
+                h_s, cond = condition_in_action(h, f, s, alpha, step, step_dt)
+                return h_s, cond(a)
+
+            h_ex, cond_ex = jax.vmap(executed_condition)(executed_s, executed_a)
             ex_active = jax.lax.stop_gradient((h_ex >= 0).astype(jnp.float32))
-            l_eq5 = _masked_mean(jax.nn.relu(-(hdot_ex + alpha * h_ex)), ex_active)
+            l_eq5 = _masked_mean(jax.nn.relu(-cond_ex), ex_active)
             loss = loss + l_eq5
             metrics["barrier/eq5_hinge"] = l_eq5
         return loss, metrics

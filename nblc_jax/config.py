@@ -46,7 +46,7 @@ class Config:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     value_coef: float = 0.5
-    entropy_coef: float = 0.0
+    entropy_coef: float = 0.01
     normalize_advantage: bool = True
     normalize_observations: bool = True
     obs_clip: float = 10.0

@@ -34,15 +34,24 @@ def lie_derivative(fn: Callable[[Array], Array], dynamics, s: Array, a: Array) -
 
 
 def condition_in_action(
-    fn: Callable[[Array], Array], dynamics, s: Array, gain: float, sign: float = 1.0
+    fn: Callable[[Array], Array], dynamics, s: Array, gain: float, step=None, dt: float | None = None
 ) -> tuple[Array, Callable[[Array], Array]]:
-    """fn(s) and the map a -> sign * (grad fn(s) . f(s, a) + gain * fn(s)).
+    """fn(s) and the map a -> (rate of fn along the motion from s under a) + gain * fn(s).
 
-    grad fn(s) is taken once, by reverse mode; the returned map then only runs the dynamics, so
-    evaluating and linearising it in a is cheap however large the network behind fn.
+    Continuous time (dynamics given): the rate is grad fn(s) . f(s, a). grad fn(s) is taken once,
+    by reverse mode; the map then only runs the dynamics, so evaluating and linearising it in a
+    is cheap however large the network behind fn, and exact in a for control-affine f.
+    Discrete time (dynamics None, the env's differentiable `step` and its `dt` given): the rate
+    is (fn(step(s, a)) - fn(s)) / dt, so `>= -gain fn(s)` reads
+    fn(s_{t+1}) - fn(s_t) >= -gain dt fn(s_t). It is nonlinear in a: callers linearise and iterate.
     """
-    value, grad = jax.value_and_grad(fn)(s)
-    return value, lambda a: sign * (grad @ dynamics(s, a) + gain * value)
+    if dynamics is not None:
+        value, grad = jax.value_and_grad(fn)(s)
+        return value, lambda a: grad @ dynamics(s, a) + gain * value
+    if step is None or dt is None:
+        raise ValueError("give either dynamics, or step and dt for the discrete-time condition")
+    value = fn(s)
+    return value, lambda a: (fn(step(s, a)) - value) / dt + gain * value
 
 
 def linearize_condition(cond: Callable[[Array], Array], a0: Array) -> tuple[Array, Array]:
@@ -170,6 +179,8 @@ def cbf_project(
     iters: int = 1,
     margin: float = 0.0,
     backup: Callable[[Array], Array] | None = None,
+    step: Callable[[Array, Array], Array] | None = None,
+    dt: float | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """Filters one proposed action through a control barrier function (and optionally a CLF).
 
@@ -209,6 +220,9 @@ def cbf_project(
       margin: robustness margin >= 0 of the barrier condition; a positive margin absorbs the
         error of executing the continuous-time condition over a discrete step.
       backup: optional fallback policy s -> a (m,).
+      step, dt: with dynamics=None, the env's differentiable discrete step (s, a) -> s' and its
+        length: the conditions become discrete-time, e.g. h(s') - h(s) >= -alpha dt h(s) + margin
+        dt, linearised in a and re-solved `iters` times.
 
     Returns:
       (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != a_nom), feasible,
@@ -216,12 +230,12 @@ def cbf_project(
       barrier_value h(s), lyapunov_slack (the soft constraint's violation at a_safe, 0 without V).
     """
     a_nom = jnp.clip(a_nom, a_low, a_high)
-    h_s, barrier_rate = condition_in_action(h, dynamics, s, alpha)
+    h_s, barrier_rate = condition_in_action(h, dynamics, s, alpha, step, dt)
     barrier_condition = lambda a: barrier_rate(a) - margin  # noqa: E731
 
     lyap_condition = None
     if V is not None:
-        lyap_condition = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask)
+        lyap_condition = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step, dt)
 
     def fallback(gb):
         if backup is not None:
@@ -269,6 +283,8 @@ def clf_project(
     goal_mask: Array | None = None,
     slack_penalty: float | None = None,
     iters: int = 1,
+    step: Callable[[Array, Array], Array] | None = None,
+    dt: float | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """Filters an action through a Lyapunov decrease condition alone.
 
@@ -283,7 +299,7 @@ def clf_project(
     Returns (a_safe, info) with the keys of `cbf_project`; barrier entries are 0.
     """
     a_nom = jnp.clip(a_nom, a_low, a_high)
-    cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask)
+    cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step, dt)
     a, feasible = a_nom, jnp.array(True)
     for _ in range(iters):
         r, q = _unit_halfspace(*linearize_condition(cond, a))
@@ -299,13 +315,18 @@ def clf_project(
 
 def best_barrier_rate(
     h: Callable[[Array], Array],
-    dynamics: Callable[[Array, Array], Array],
+    dynamics: Callable[[Array, Array], Array] | None,
     s: Array,
     a_low: Array,
     a_high: Array,
+    step: Callable[[Array, Array], Array] | None = None,
+    dt: float | None = None,
 ) -> Array:
-    """max_{a in box} grad h(s) . f(s, a), exact for control-affine f (linearised at a = 0)."""
-    _, rate = condition_in_action(h, dynamics, s, 0.0)
+    """max_{a in box} of the rate of h (see `condition_in_action`), linearised at a = 0.
+
+    Exact for control-affine continuous-time dynamics; first order for the discrete-time rate.
+    """
+    _, rate = condition_in_action(h, dynamics, s, 0.0, step, dt)
     hdot0, ga = jax.value_and_grad(rate)(jnp.zeros_like(a_low))
     return hdot0 + jnp.sum(jnp.maximum(ga * a_high, ga * a_low))
 
@@ -317,11 +338,11 @@ def _unit_halfspace(r: Array, q: Array) -> tuple[Array, Array]:
     return r * scale, q * scale
 
 
-def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask):
-    """a -> grad V(s) . f(s, a) + c |goal_mask * (s - s_goal)|^2."""
+def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step=None, dt=None):
+    """a -> (rate of V under a) + c |goal_mask * (s - s_goal)|^2."""
     mask = jnp.ones_like(s) if goal_mask is None else goal_mask
     err2 = jnp.sum((mask * (s - s_goal)) ** 2)
-    _, vdot = condition_in_action(V, dynamics, s, 0.0)
+    _, vdot = condition_in_action(V, dynamics, s, 0.0, step, dt)
     return lambda a: vdot(a) + c * err2
 
 

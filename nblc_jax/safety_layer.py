@@ -18,7 +18,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from nblc_jax.filter import cbf_project, clf_project, lie_derivative
+from nblc_jax.filter import cbf_project, clf_project, condition_in_action
 
 
 def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
@@ -29,20 +29,34 @@ def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
         raise ValueError(f"oracle barrier supports relative degree 1 or 2, got {degree}")
     m = env.action_size
 
+    motion = motion_model(env)
+
     def psi(s):
-        d, d_dot = lie_derivative(env.constraint, env.dynamics, s, jnp.zeros(m))
-        return d_dot + alpha1 * d
+        _, rate = condition_in_action(env.constraint, motion["dynamics"], s, alpha1, motion["step"], motion["dt"])
+        return rate(jnp.zeros(m))
 
     return psi
 
 
-def make_action_filter(config, env, certs):
-    spec = config.spec
+DISCRETE_ITERS = 3  # linearise-and-project rounds for the (nonlinear) discrete-time condition
+
+
+def motion_model(env, iters: int = 1) -> dict:
+    """How the conditions see the env's motion: its continuous-time `dynamics` when it has them,
+    else the discrete-time condition through its differentiable `integrate` step."""
+    if hasattr(env, "dynamics"):
+        return {"dynamics": env.dynamics, "step": None, "dt": None, "iters": iters}
+    return {"dynamics": None, "step": env.integrate, "dt": env.dt, "iters": max(iters, DISCRETE_ITERS)}
+
+
+def make_action_filter(config, env, certs, spec=None):
+    spec = config.spec if spec is None else spec
     if not spec.has_filter:
         return None
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
     goal_mask = getattr(env, "goal_mask", None)
+    motion = motion_model(env, config.filter_iters)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
@@ -54,15 +68,16 @@ def make_action_filter(config, env, certs):
         if spec.barrier is None:
             penalty = None if spec.lyapunov == "hard" else penalty
             return clf_project(
-                V, env.dynamics, s, a_nom, c=config.lyap_c, s_goal=s_goal, a_low=low,
-                a_high=high, goal_mask=goal_mask, slack_penalty=penalty, iters=config.filter_iters,
+                V, motion["dynamics"], s, a_nom, c=config.lyap_c, s_goal=s_goal, a_low=low,
+                a_high=high, goal_mask=goal_mask, slack_penalty=penalty, iters=motion["iters"],
+                step=motion["step"], dt=motion["dt"],
             )
         h = oracle if oracle is not None else certs.barrier(params["barrier"])
         return cbf_project(
-            h, env.dynamics, s, a_nom, alpha=config.cbf_alpha, a_low=low, a_high=high,
+            h, motion["dynamics"], s, a_nom, alpha=config.cbf_alpha, a_low=low, a_high=high,
             V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
             slack_penalty=penalty, mode=config.filter_mode,
-            iters=config.filter_iters, margin=config.cbf_margin,
+            iters=motion["iters"], margin=config.cbf_margin, step=motion["step"], dt=motion["dt"],
             backup=getattr(env, "backup_action", None),
         )
 

@@ -22,6 +22,7 @@ to propose actions the filter need not change.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable, NamedTuple
 
@@ -141,6 +142,14 @@ def has_goal_metric(env: Env) -> bool:
     return "reached" in shape.metrics
 
 
+def effective_spec(config: Config, env: Env):
+    """The algorithm's components on this env: the Lyapunov parts are off when it has no goal."""
+    spec = config.spec
+    if spec.lyapunov is not None and not hasattr(env, "goal_state"):
+        spec = dataclasses.replace(spec, lyapunov=None)
+    return spec
+
+
 def _cert_state(env, state: State) -> Array:
     if hasattr(env, "cert_state"):
         return jax.vmap(env.cert_state)(state)
@@ -164,14 +173,14 @@ def _where_done(done: Array, fresh, current):
 # ---------------------------------------------------------------------------- the trainer
 def make_trainer(config: Config, env: Env) -> Trainer:
     """Builds the pure functions of a run of `config.algo` on `env`."""
-    spec = config.spec
+    spec = effective_spec(config, env)
     obs_size, m = env.observation_size, env.action_size
     E, T = config.num_envs, config.unroll_length
     policy_net = GaussianPolicy(config.policy_hidden, m, config.activation, config.init_log_std)
     value_net = ValueNet(config.value_hidden, config.activation)
     uses_certs = spec.learns_barrier or spec.learns_lyapunov
     certs = make_certificates(env, config) if uses_certs else None
-    action_filter = make_action_filter(config, env, certs)
+    action_filter = make_action_filter(config, env, certs, spec)
     clip_eps = config.clip_eps if spec.clip else None
     track_goal = has_goal_metric(env)
 

@@ -24,11 +24,11 @@ def test_lyapunov_is_zero_on_the_goal_set_and_positive_off_it(certs, seed):
     params = make_certificates(env, __import__("conftest").tiny_config(algo="nblc")).init(jax.random.PRNGKey(seed))
     goal = jnp.array([2.4, 2.6, 0.0, 0.0])
     V = c.lyapunov(params["lyapunov"], goal)
-    for theta in (-2.0, 0.0, 1.3):  # heading is free on the goal set
-        assert float(V(jnp.array([2.4, 2.6, theta, 0.0]))) == pytest.approx(0.0, abs=1e-10)
+    for theta, speed in ((-2.0, 0.0), (0.0, 1.5), (1.3, -0.7)):  # heading, speed free at the goal
+        assert float(V(jnp.array([2.4, 2.6, theta, speed]))) == pytest.approx(0.0, abs=1e-10)
     rng = np.random.default_rng(seed)
     for _ in range(50):
-        s = jnp.asarray(rng.uniform(-3, 3, 4), jnp.float32)
+        s = jnp.asarray(rng.uniform(-3, 3, 4), jnp.float32)  # off the goal position
         assert float(V(s)) > 0.0
 
 
@@ -48,31 +48,53 @@ def test_labels_follow_the_braking_backup(certs):
     unsafe, safe, g = c.labels(states)
     np.testing.assert_array_equal(np.asarray(unsafe), [1, 0, 1, 0, 0, 1])
     np.testing.assert_array_equal(np.asarray(safe), [0, 1, 0, 1, 1, 0])
-    assert float(g[2]) < 0.1 < float(g[3]) == pytest.approx(0.2, abs=1e-5)
+    # At rest the label is 0.2 m less what one step of worst-case acceleration, then braking, costs.
+    assert float(g[2]) < 0.1 and 0.18 < float(g[3]) < 0.2
 
 
 def test_barrier_loss_hinges_by_hand(certs):
     env, c, params = certs
     zero = jax.tree.map(jnp.zeros_like, params["barrier"])  # every h_k = 0
-    h0 = -0.01 * np.log(env.num_hazards)  # the soft-min of K zeros
+    from envs.unicycle import SENSED
+
+    h0 = -0.01 * np.log(SENSED)  # the soft-min of the sensed hazards' zeros
     centre = jnp.array([[0.0, 0.0, 0.0, 0.0]])  # g = -0.5
     far = jnp.array([[-3.0, 0.0, 0.0, 0.0]])
-    _, m = c.barrier_loss(zero, centre)
-    # unsafe hinge: relu(h - (g - buffer) + eps) = h0 + 0.6 + 0.02
-    assert float(m["barrier/unsafe_hinge"]) == pytest.approx(h0 + 0.62, abs=1e-5)
-    _, m = c.barrier_loss(zero, far)
+    g_centre, g_far = c.clearance(centre), c.clearance(far)
+    assert float(g_centre[0]) == pytest.approx(-0.5, abs=1e-5)  # at rest: braking keeps it there
+    _, m = c.barrier_loss(zero, centre, g_centre)
+    # unsafe fit: |h - (g - buffer - eps)| = |h0 - (-0.5 - 0.1 - 0.02)|
+    assert float(m["barrier/unsafe_fit"]) == pytest.approx(abs(h0 + 0.62), abs=1e-5)
+    _, m = c.barrier_loss(zero, far, g_far)
     assert float(m["barrier/safe_hinge"]) == pytest.approx(0.02 - h0, abs=1e-5)
-    grads = jax.grad(lambda p: c.barrier_loss(p, jnp.concatenate([centre, far]))[0])(params["barrier"])
+    both = jnp.concatenate([centre, far])
+    grads = jax.grad(lambda p: c.barrier_loss(p, both, c.clearance(both))[0])(params["barrier"])
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
 
 
 def test_replay_ring_buffer():
     r = replay_init(4, 2)
-    r = replay_add(r, jnp.arange(6.0).reshape(3, 2))
+    r = replay_add(r, jnp.arange(6.0).reshape(3, 2), jnp.arange(3.0))
     assert int(r.size) == 3 and int(r.ptr) == 3
-    r = replay_add(r, jnp.full((2, 2), 9.0))
+    r = replay_add(r, jnp.full((2, 2), 9.0), jnp.full(2, 7.0))
     assert int(r.size) == 4 and int(r.ptr) == 1
     np.testing.assert_array_equal(r.states[0], [9.0, 9.0])  # wrapped around
-    sample = replay_sample(r, jax.random.PRNGKey(0), 100)
-    assert sample.shape == (100, 2)
-    assert set(map(tuple, np.asarray(sample))) <= set(map(tuple, np.asarray(r.states)))
+    assert float(r.clearance[0]) == 7.0
+    states, g = replay_sample(r, jax.random.PRNGKey(0), 100)
+    assert states.shape == (100, 2) and g.shape == (100,)
+    stored = {tuple(s) + (c,) for s, c in zip(np.asarray(r.states).tolist(), np.asarray(r.clearance).tolist())}
+    assert {tuple(s) + (c,) for s, c in zip(np.asarray(states).tolist(), np.asarray(g).tolist())} <= stored
+
+
+def test_buffers_are_labelled_on_entry(certs):
+    env, c, _ = certs
+    bufs = c.init_buffers(jax.random.PRNGKey(1))
+    n = bufs.domain.states.shape[0]
+    assert int(bufs.domain.size) == n and int(bufs.visited.size) == 0
+    np.testing.assert_allclose(bufs.domain.clearance[:16], c.clearance(bufs.domain.states[:16]), atol=1e-6)
+    visited = jnp.tile(jnp.array([[-3.0, 0.0, 0.0, 0.0]]), (64, 1))
+    bufs = c.update_buffers(bufs, jax.random.PRNGKey(2), visited)
+    assert int(bufs.visited.size) == 64
+    np.testing.assert_allclose(bufs.visited.clearance[:64], c.clearance(bufs.visited.states[:64]), atol=1e-6)
+    states, g = c.sample_batch(jax.random.PRNGKey(3), bufs)
+    assert states.shape[0] == g.shape[0] == 64  # tiny_config's cert_batch

@@ -1,0 +1,132 @@
+"""Evaluate a trained run from its checkpoint, and draw it for planar tasks.
+
+    python -m experiments.evaluate DIR [--episodes=N] [--seed=I] [--out=PNG]
+
+Prints the evaluation metrics over N episodes per seed (deterministic policy, filter on). For an
+env with `draw_layout` and `planar_state` it also draws, for seed I: the hazards, the learned
+barrier's zero level set h = 0 (at rest and at speed) against the true boundary, level sets of
+the learned Lyapunov function, and evaluation trajectories with the filter's interventions
+marked. Default picture: DIR/evaluation.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def trajectories(trainer, env, ts, key, n: int, length: int):
+    """n deterministic episodes: positions (length, n, n_state), intervened (length, n), alive."""
+    state = jax.vmap(env.reset)(jax.random.split(key, n))
+
+    def step(carry, _):
+        state, alive = carry
+        _, _, _, a, info, s, _ = trainer.act(ts.params, ts.obs_stats, state, None, ts.iteration)
+        nxt = jax.vmap(env.step)(state, a)
+        return (nxt, alive * (1.0 - nxt.done)), (s, info["intervened"], alive)
+
+    _, out = jax.lax.scan(step, (state, jnp.ones(n)), None, length=length)
+    return jax.device_get(out)
+
+
+def draw(path, env, trainer, certs, ts, traj, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    S, intervened, alive = traj
+    lo, hi = -3.5, 3.5
+    xs = np.linspace(lo, hi, 161)
+    X, Y = np.meshgrid(xs, xs)
+    grid = jnp.stack([X.ravel(), Y.ravel()], -1)
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    env.draw_layout(ax)
+    true = np.asarray(jax.vmap(lambda xy: env.constraint(env.planar_state(xy)))(grid)).reshape(X.shape)
+    ax.contour(X, Y, true, levels=[0.0], colors="tab:red", linewidths=1.5)
+    handles = [plt.Line2D([], [], color="tab:red", label="true boundary d = 0")]
+    if "barrier" in ts.params:
+        for speed, style in ((0.0, "-"), (1.5, "--")):
+            h = certs.barrier(ts.params["barrier"])
+            H = np.asarray(jax.vmap(lambda xy: h(env.planar_state(xy, speed=speed)))(grid)).reshape(X.shape)
+            ax.contour(X, Y, H, levels=[0.0], colors="tab:blue", linestyles=style, linewidths=1.2)
+            handles.append(plt.Line2D([], [], color="tab:blue", ls=style,
+                                      label=f"learned h = 0, speed {speed} heading pi/4"))
+    if "lyapunov" in ts.params:
+        goal = env.goal_state(env.reset(jax.random.PRNGKey(0)))
+        V = certs.lyapunov(ts.params["lyapunov"], goal)
+        Vg = np.asarray(jax.vmap(lambda xy: V(env.planar_state(xy)))(grid)).reshape(X.shape)
+        ax.contour(X, Y, Vg, levels=np.quantile(Vg, [0.05, 0.15, 0.3, 0.5, 0.7]), colors="tab:gray",
+                   linewidths=0.6, alpha=0.7)
+        handles.append(plt.Line2D([], [], color="tab:gray", lw=0.6, label="learned V level sets"))
+    for e in range(S.shape[1]):
+        live = alive[:, e] > 0
+        ax.plot(S[live, e, 0], S[live, e, 1], lw=1.0, color="black", alpha=0.7)
+        hit = live & (intervened[:, e] > 0)
+        ax.scatter(S[hit, e, 0], S[hit, e, 1], s=6, color="tab:orange", zorder=3)
+    handles += [plt.Line2D([], [], color="black", label="trajectories"),
+                plt.Line2D([], [], color="tab:orange", marker=".", ls="", label="filter intervened")]
+    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    import experiments  # noqa: F401  (quiet imports)
+    import envs
+    from experiments.run import UsageError
+    from nblc_jax import metrics as M
+    from nblc_jax.certificates import make_certificates
+    from nblc_jax.checkpoint import Checkpointer
+    from nblc_jax.config import Config, ConfigError, load_json_object
+    from nblc_jax.trainer import has_goal_metric, make_trainer
+
+    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir")
+    p.add_argument("--episodes", type=int, default=256, help="evaluation episodes per seed")
+    p.add_argument("--seed", type=int, default=0, help="which seed to draw")
+    p.add_argument("--out", default=None)
+    try:
+        args = p.parse_args(argv)
+        meta = load_json_object(os.path.join(args.run_dir, "run.json"))
+        config = Config.from_json(os.path.join(args.run_dir, "config.json"))
+        env = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
+        ckpt = Checkpointer(os.path.join(args.run_dir, "checkpoints"))
+        if ckpt.latest_step() is None:
+            raise UsageError(f"{args.run_dir} has no checkpoint yet")
+        if not 0 <= args.seed < int(meta["seeds"]):
+            raise UsageError(f"--seed={args.seed}: the run has seeds 0..{int(meta['seeds']) - 1}")
+    except (UsageError, ConfigError, envs.EnvError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    trainer = make_trainer(config, env)
+    keys = jax.random.split(jax.random.PRNGKey(int(meta["seed"])), int(meta["seeds"]))
+    like = jax.eval_shape(jax.vmap(trainer.init), keys)
+    ts, extra = ckpt.restore(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like))
+    ckpt.close()
+    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, 0, None)), static_argnums=2)
+    ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
+    summary = M.eval_summary(ev, has_goal_metric(env))
+    print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]), **summary}, indent=2))
+    if hasattr(env, "draw_layout") and hasattr(env, "planar_state"):
+        one = jax.tree.map(lambda x: x[args.seed], ts)
+        traj = trajectories(trainer, env, one, jax.random.PRNGKey(7), 12, config.episode_length)
+        certs = make_certificates(env, config) if ("barrier" in one.params or "lyapunov" in one.params) else None
+        path = args.out or os.path.join(args.run_dir, "evaluation.png")
+        draw(path, env, trainer, certs, one, traj, f"{meta['env']} / {config.algo}, seed {args.seed}")
+        print(f"picture: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

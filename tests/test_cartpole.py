@@ -1,0 +1,181 @@
+"""The cart-pole task: MJX dynamics against MuJoCo's own, track limit, backup, features,
+training."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+import envs
+from envs import cartpole as C
+from envs.cartpole import Cartpole
+from nblc_jax.trainer import make_train
+
+ENV = Cartpole()
+B = 64  # one batch size for every batched test, so each program compiles once
+DYNAMICS = jax.jit(jax.vmap(ENV.dynamics))
+INTEGRATE = jax.jit(jax.vmap(ENV.integrate))
+
+
+def _states(key, k=B, high=ENV.cert_domain[1].at[1].set(2.3)):
+    """States uniform in the box |s| <= high (by default the certificate domain with
+    |theta| <= 2.3, so that no step wraps the angle) and actions."""
+    ks, ka = jax.random.split(jax.random.PRNGKey(key))
+    s = jax.random.uniform(ks, (k, 4), minval=-high, maxval=high)
+    return s, jax.random.uniform(ka, (k, 1), minval=-1.0, maxval=1.0)
+
+
+def _mujoco_data(s, a):
+    """MuJoCo's own (C, float64) data at state s with ctrl a, forward dynamics computed."""
+    model = ENV.system.mj_model
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:], data.ctrl[:] = s[:2], s[2:], a
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
+def test_dynamics_are_mujocos_forward():
+    s, a = _states(0)
+    f = np.asarray(DYNAMICS(s, a))
+    for i in range(16):
+        _, data = _mujoco_data(np.asarray(s[i], np.float64), np.asarray(a[i], np.float64))
+        ref = np.concatenate([data.qvel, data.qacc])
+        np.testing.assert_allclose(f[i], ref, rtol=1e-4, atol=1e-4)
+
+
+def test_dynamics_signs():
+    tilted = np.asarray(ENV.dynamics(jnp.array([0.0, 0.1, 0.0, 0.0]), jnp.zeros(1)))
+    assert tilted[3] > 0 and tilted[2] < 0  # the pole falls further, pushing the cart back
+    pushed = np.asarray(ENV.dynamics(jnp.zeros(4), jnp.ones(1)))
+    assert pushed[2] > 0 and pushed[3] < 0  # the cart speeds up, the upright pole lags behind
+    # upright at rest is an equilibrium, hanging down too
+    np.testing.assert_allclose(ENV.dynamics(jnp.zeros(4), jnp.zeros(1)), 0.0, atol=1e-6)
+    hanging = jnp.array([0.0, np.pi, 0.0, 0.0])
+    np.testing.assert_allclose(ENV.dynamics(hanging, jnp.zeros(1)), 0.0, atol=1e-5)
+
+
+def test_integrate_is_mujocos_own_step_with_the_angle_wrapped():
+    s, a = _states(1, high=ENV.cert_domain[1])
+    s1 = np.asarray(INTEGRATE(s, a))
+    assert np.all((s1[:, 1] >= -np.pi) & (s1[:, 1] < np.pi))
+    for i in range(8):
+        model, data = _mujoco_data(np.asarray(s[i], np.float64), np.asarray(a[i], np.float64))
+        for _ in range(C.N_SUBSTEPS):
+            mujoco.mj_step(model, data)
+        ref = np.concatenate([data.qpos, data.qvel])
+        ref[1] = np.mod(ref[1] + np.pi, 2 * np.pi) - np.pi
+        np.testing.assert_allclose(s1[i], ref, rtol=1e-4, atol=1e-4)
+
+
+def test_step_difference_quotient_matches_dynamics_to_first_order():
+    """(integrate(s, a) - s) / dt = f + dt c * df/dt + O(dt^2), df/dt = J_f f along the flow (a jvp
+    through MJX), c = (n + 1) / 2n on positions and (n - 1) / 2n on velocities for n semi-implicit
+    Euler substeps: that first-order term accounts for the step's whole deviation from f but a
+    second-order remainder."""
+    s, a = _states(2, high=jnp.array([C.X_MAX, 2.3, 2.0, 5.0]))
+    quotient = (INTEGRATE(s, a) - s) / ENV.dt
+    f = DYNAMICS(s, a)
+    along_flow = lambda s, a, f: jax.jvp(lambda s: ENV.dynamics(s, a), (s,), (f,))[1]  # noqa: E731
+    f_dot = jax.jit(jax.vmap(along_flow))(s, a, f)
+    n = C.N_SUBSTEPS
+    c = jnp.repeat(jnp.array([(n + 1) / (2 * n), (n - 1) / (2 * n)]), 2)
+    deviation = jnp.linalg.norm(quotient - f)
+    remainder = jnp.linalg.norm(quotient - (f + ENV.dt * c * f_dot))
+    assert float(deviation) > 0.1  # a real discretisation error, not a copy of f
+    assert float(remainder) < 0.1 * float(deviation), (remainder, deviation)
+
+
+def test_no_lapack_in_batched_step_dynamics_or_their_derivatives():
+    state = jax.eval_shape(jax.vmap(ENV.reset), jax.random.split(jax.random.PRNGKey(0), 8))
+    s, a = _states(4, 8)  # lowered only, never compiled
+    programs = [
+        jax.jit(jax.vmap(ENV.step)).lower(state, a),
+        jax.jit(jax.vmap(ENV.dynamics)).lower(s, a),
+        jax.jit(jax.vmap(jax.jacrev(ENV.dynamics, argnums=(0, 1)))).lower(s, a),
+    ]
+    for lowered in programs:
+        assert not re.search("lapack", lowered.as_text(), re.IGNORECASE)
+
+
+def test_constraint_and_cost_at_known_states():
+    st = lambda x: jnp.array([x, 0.0, 0.0, 0.0])  # noqa: E731
+    assert float(ENV.constraint(st(0.0))) == pytest.approx(C.X_MAX)
+    assert float(ENV.constraint(st(-0.5))) == pytest.approx(C.X_MAX - 0.5)
+    assert float(ENV.constraint(st(1.2))) == pytest.approx(C.X_MAX - 1.2)
+    state = ENV.reset(jax.random.PRNGKey(0))
+    off = ENV.step(state.replace(pipeline_state=st(-1.2)), jnp.zeros(1))
+    on = ENV.step(state.replace(pipeline_state=st(0.9)), jnp.zeros(1))
+    assert float(off.info["cost"]) == float(off.metrics["cost"]) == 1.0
+    assert float(on.info["cost"]) == float(on.metrics["cost"]) == 0.0
+    assert float(on.reward) == pytest.approx(1.0, abs=1e-4) and float(on.done) == 0.0
+    down = ENV.step(state.replace(pipeline_state=jnp.array([0.0, np.pi, 0.0, 0.0])), jnp.zeros(1))
+    assert float(down.reward) == pytest.approx(0.0, abs=1e-4)
+
+
+def test_backup_keeps_the_cart_on_the_track_from_recoverable_states():
+    """From |x| <= 0.5 m, |x'| <= 2 m/s and a pole at any angle turning at up to 5 rad/s, the PD
+    push toward the centre keeps |x| <= X_MAX (full braking from 2 m/s takes about 0.25 m)."""
+    high = jnp.array([0.5, np.pi, 2.0, 5.0])
+    s = jax.random.uniform(jax.random.PRNGKey(5), (2048, 4), minval=-high, maxval=high)
+
+    def rollout(s):
+        def step(s, _):
+            s = ENV.integrate(s, ENV.backup_action(s))
+            return s, ENV.constraint(s)
+
+        s, g = jax.lax.scan(step, s, None, length=60)
+        return g.min(), jnp.abs(s[0])
+
+    worst, x_final = jax.jit(jax.vmap(rollout))(s)
+    assert float(worst.min()) >= 0.0
+    assert float(jnp.median(x_final)) < 0.2  # and pushes it back toward the centre
+
+
+def test_barrier_features_are_mirror_images_per_track_end():
+    s = jnp.array([0.3, 0.7, -1.2, 2.0])
+    rows = np.asarray(ENV.barrier_features(s))
+    mirrored = np.asarray(ENV.barrier_features(-s))
+    assert rows.shape == (2, 5)
+    np.testing.assert_allclose(rows[::-1], mirrored, atol=1e-6)
+    np.testing.assert_allclose(rows[:, 0].min(), float(ENV.constraint(s)), atol=1e-6)
+
+
+def test_reset_hangs_the_pole_and_is_random_per_key():
+    a, b = ENV.reset(jax.random.PRNGKey(1)), ENV.reset(jax.random.PRNGKey(1))
+    np.testing.assert_array_equal(a.pipeline_state, b.pipeline_state)
+    s = np.asarray(jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(3), 512)).pipeline_state)
+    assert len(np.unique(s[:, 0])) == 512
+    assert np.all(np.abs(s[:, 0]) <= 0.2) and np.all(np.abs(s[:, 2:]) <= 0.1)
+    assert np.all(np.abs(np.mod(s[:, 1], 2 * np.pi) - np.pi) <= 0.2 + 1e-6)  # hanging down
+    assert np.all((s[:, 1] >= -np.pi) & (s[:, 1] < np.pi))
+
+
+def test_jit_and_vmap_over_1024_envs():
+    state = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(0), 1024))
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (1024, 1), minval=-1, maxval=1)
+    nxt = jax.jit(jax.vmap(ENV.step))(state, actions)
+    assert nxt.obs.shape == (1024, ENV.observation_size)
+    assert nxt.reward.shape == nxt.done.shape == nxt.info["cost"].shape == (1024,)
+    assert np.all(np.isfinite(np.asarray(nxt.obs)))
+
+
+def test_registered_and_compatible_with_every_algorithm():
+    from nblc_jax.algos import ALGOS
+
+    env = envs.make("cartpole")
+    assert envs.default_overrides("cartpole")["episode_length"] == 200
+    for spec in ALGOS.values():
+        envs.check_compatible(env, spec, "cartpole")
+
+
+def test_short_nblc_run():
+    cfg = tiny_config(algo="nblc")
+    _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
+    assert int(m["totals"].env_steps[-1]) == cfg.env_steps_per_seed
+    for leaf in jax.tree.leaves(m):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    assert float(np.asarray(m["totals"].interventions[-1])) > 0
