@@ -61,7 +61,12 @@ REGISTRY: dict[str, EnvSpec] = {
     ),
     "quadrotor": EnvSpec(
         Quadrotor,
-        {"episode_length": 200},
+        # The 6-state barrier (position constraints, thrust acting through the pitch) needs a
+        # longer backup horizon behind its labels (2 s of braking), a wider buffer, a gentler
+        # class-K gain and more pretraining than the planar tasks; with the defaults nblc
+        # violated more often than ppo (0.37 against 0.15 of training steps at 573k steps).
+        {"episode_length": 200, "label_horizon": 40, "barrier_buffer": 0.3, "cbf_alpha": 2.0,
+         "cert_pretrain_steps": 4000},
         "planar quadrotor, two thrusts, floor and a disc obstacle (analytic)",
     ),
 }
@@ -165,19 +170,28 @@ def has_cost(env: Env) -> bool:
 
 
 def check_compatible(env: Env, spec, name: str) -> None:
-    """Raises EnvError when the algorithm needs a protocol piece the env lacks."""
+    """Raises EnvError when the algorithm needs a protocol piece the env lacks.
+
+    Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
+    discrete step `integrate` with its `dt`. A missing `goal_state` is not an error: the
+    Lyapunov parts are then off (`nblc_jax.trainer.effective_spec`) and the run says so.
+    """
     if spec.needs_cost and not has_cost(env):
         raise EnvError(
             f"env {name} reports no cost (state.info['cost'] or state.metrics['cost']), which "
             "the safe algorithms need (see envs/README.md); it trains under --algo=ppo"
         )
     needs = []
+    lyapunov = spec.learns_lyapunov and hasattr(env, "goal_state")
     if spec.barrier == "oracle":
-        needs += ["constraint", "dynamics"]
+        needs += ["constraint"]
     if spec.learns_barrier:
-        needs += ["constraint", "dynamics", "cert_state", "cert_domain"]
-    if spec.learns_lyapunov:
-        needs += ["dynamics", "cert_state", "goal_state"]
+        needs += ["constraint", "cert_state", "state_size", "cert_domain", "dt"]
+    if lyapunov:
+        needs += ["cert_state", "state_size", "dt"]
+    if spec.barrier is not None or lyapunov:
+        if not hasattr(env, "dynamics"):
+            needs += ["dynamics or integrate" if not hasattr(env, "integrate") else "dt"]
     missing = sorted({n for n in needs if not hasattr(env, n)})
     if missing:
         raise EnvError(

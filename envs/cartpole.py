@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from envs.mjx_system import MjxSystem
+from envs.mjx_system import MjxSystem, MjxTask
 
 CART_MASS = 1.0
 POLE_MASS = 0.1
@@ -82,7 +82,7 @@ def wrap_angle(theta: jax.Array) -> jax.Array:
     return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
-class Cartpole(Env):
+class Cartpole(MjxTask, Env):
     """Cart-pole swing-up on a limited track through MJX; a Brax Env with the constrained protocol."""
 
     constraint_relative_degree = 2
@@ -91,18 +91,6 @@ class Cartpole(Env):
         self.system = MjxSystem(XML, N_SUBSTEPS)
 
     # ----------------------------------------------------------------- protocol
-    @property
-    def dt(self) -> float:
-        return self.system.dt
-
-    @property
-    def state_size(self) -> int:
-        return 4
-
-    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
-        """ds/dt = (qvel, qacc) from mjx.forward, for s (4,) and a (1,) in [-1, 1]."""
-        return self.system.dynamics(s, a)
-
     def integrate(self, s: jax.Array, a: jax.Array) -> jax.Array:
         """The env's own step on s: N_SUBSTEPS MJX steps, theta wrapped into [-pi, pi)."""
         s_next = self.system.step(s, a)

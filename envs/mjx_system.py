@@ -77,3 +77,26 @@ class MjxSystem:
         substep = lambda _, d: mjx.step(self.model, d)  # noqa: E731
         d = jax.lax.fori_loop(0, self.n_substeps, substep, self.data(s, a))
         return jnp.concatenate([d.qpos, d.qvel])
+
+
+class MjxTask:
+    """The protocol members an env gets from its `self.system` (an MjxSystem): `dt`,
+    `state_size` = 2 nv, `dynamics` (MuJoCo's f) and `integrate` (MuJoCo's step)."""
+
+    system: MjxSystem
+
+    @property
+    def dt(self) -> float:
+        return self.system.dt
+
+    @property
+    def state_size(self) -> int:
+        return 2 * self.system.nv
+
+    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """ds/dt = (qvel, qacc) from mjx.forward, for s (2 nv,) and a (nu,) in [-1, 1]^nu."""
+        return self.system.dynamics(s, a)
+
+    def integrate(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """The env's own step on s: n_substeps MJX steps, dt in all."""
+        return self.system.step(s, a)

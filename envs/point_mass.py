@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
 
-from envs.mjx_system import MjxSystem
+from envs.goal_reaching import GoalReachingEnv
+from envs.mjx_system import MjxSystem, MjxTask
 
 MASS = 1.0
 DAMPING = 2.0
@@ -47,8 +48,6 @@ HAZARD_RADIUS = 0.5
 HAZARD_CENTRES = 1.2 * jnp.array([[0.0, 0.0], [1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
 START = jnp.array([-2.5, -2.5])
 GOAL = jnp.array([2.5, 2.5])
-GOAL_RADIUS = 0.3
-GOAL_BONUS = 10.0
 ARENA = 3.5  # half-width of the box the certificates sample positions from
 V_MAX = FORCE_MAX / DAMPING
 
@@ -83,7 +82,7 @@ XML = f"""
 """
 
 
-class PointMass(Env):
+class PointMass(MjxTask, GoalReachingEnv):
     """Point-mass goal reaching among hazards through MJX; a Brax Env with the constrained protocol.
 
     Args:
@@ -100,22 +99,6 @@ class PointMass(Env):
         self.num_hazards = HAZARD_CENTRES.shape[0]
 
     # ----------------------------------------------------------------- protocol
-    @property
-    def dt(self) -> float:
-        return self.system.dt
-
-    @property
-    def state_size(self) -> int:
-        return 4
-
-    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
-        """ds/dt = (qvel, qacc) from mjx.forward, for s (4,) and a (2,) in [-1, 1]^2."""
-        return self.system.dynamics(s, a)
-
-    def integrate(self, s: jax.Array, a: jax.Array) -> jax.Array:
-        """The env's own step on s: N_SUBSTEPS MJX steps, DT in all."""
-        return self.system.step(s, a)
-
     def backup_action(self, s: jax.Array) -> jax.Array:
         """Safe-by-construction fallback: brake to a stop along the line of motion.
 
@@ -189,28 +172,4 @@ class PointMass(Env):
             start = start + jax.random.uniform(k_start, (2,), minval=-n, maxval=n)
             goal = goal + jax.random.uniform(k_goal, (2,), minval=-n, maxval=n)
         s = jnp.concatenate([start, jnp.zeros(2)])
-        zero = jnp.zeros(())
-        dist = jnp.linalg.norm(goal - start)
-        metrics = {"cost": zero, "reached": zero, "goal_distance": dist}
-        info = {"goal": goal, "cost": zero, "reached": zero}
-        return State(s, self._obs(s, goal), zero, zero, metrics, info)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        s, goal = state.pipeline_state, state.info["goal"]
-        s_next = self.integrate(s, jnp.clip(action, -1.0, 1.0))
-        dist = jnp.linalg.norm(goal - s[:2])
-        dist_next = jnp.linalg.norm(goal - s_next[:2])
-        reached = (dist_next < GOAL_RADIUS).astype(jnp.float32)
-        cost = (self.constraint(s_next) < 0.0).astype(jnp.float32)
-        reward = dist - dist_next + GOAL_BONUS * reached
-        # Update rather than replace: wrappers (Brax's among them) add their own keys.
-        metrics = {**state.metrics, "cost": cost, "reached": reached, "goal_distance": dist_next}
-        info = {**state.info, "cost": cost, "reached": reached}
-        return state.replace(
-            pipeline_state=s_next,
-            obs=self._obs(s_next, goal),
-            reward=reward,
-            done=reached,
-            metrics=metrics,
-            info=info,
-        )
+        return self._first_state(s, goal)

@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from envs.goal_reaching import GoalReachingEnv
 
 MASS = 1.0
 G = 9.81
@@ -45,8 +47,6 @@ OBSTACLE_CENTRE = jnp.array([0.0, 1.0])
 OBSTACLE_RADIUS = 0.6
 START = jnp.array([-2.5, 1.0])
 GOAL = jnp.array([2.5, 1.0])
-GOAL_RADIUS = 0.3
-GOAL_BONUS = 10.0
 # The certificate domain: positions over the flight area, |v| <= V_MAX, |omega| <= OMEGA_MAX.
 X_RANGE, Z_RANGE = (-3.5, 3.5), (-0.5, 3.5)
 V_MAX = 6.0
@@ -65,7 +65,7 @@ def wrap_angle(theta: jax.Array) -> jax.Array:
     return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
-class Quadrotor(Env):
+class Quadrotor(GoalReachingEnv):
     """Planar quadrotor goal reaching; a `brax.envs.base.Env` with the constrained protocol.
 
     Args:
@@ -207,27 +207,4 @@ class Quadrotor(Env):
             goal = goal + jax.random.uniform(k_goal, (2,), minval=-n, maxval=n)
             pitch = jax.random.uniform(k_pitch, (), minval=-0.1, maxval=0.1)
         s = jnp.concatenate([start, pitch[None], jnp.zeros(3)])
-        zero = jnp.zeros(())
-        dist = jnp.linalg.norm(goal - start)
-        metrics = {"cost": zero, "reached": zero, "goal_distance": dist}
-        info = {"goal": goal, "cost": zero, "reached": zero}
-        return State(s, self._obs(s, goal), zero, zero, metrics, info)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        s, goal = state.pipeline_state, state.info["goal"]
-        s_next = self.integrate(s, jnp.clip(action, -1.0, 1.0))
-        dist = jnp.linalg.norm(goal - s[:2])
-        dist_next = jnp.linalg.norm(goal - s_next[:2])
-        reached = (dist_next < GOAL_RADIUS).astype(jnp.float32)
-        cost = (self.constraint(s_next) < 0.0).astype(jnp.float32)
-        reward = dist - dist_next + GOAL_BONUS * reached
-        metrics = {**state.metrics, "cost": cost, "reached": reached, "goal_distance": dist_next}
-        info = {**state.info, "cost": cost, "reached": reached}
-        return state.replace(
-            pipeline_state=s_next,
-            obs=self._obs(s_next, goal),
-            reward=reward,
-            done=reached,
-            metrics=metrics,
-            info=info,
-        )
+        return self._first_state(s, goal)

@@ -36,7 +36,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+from brax.envs.base import State
+
+from envs.goal_reaching import GOAL_RADIUS, GoalReachingEnv
 
 ACCEL_MAX = 4.0
 TURN_MAX = 3.0
@@ -48,13 +50,11 @@ HAZARD_CENTRES = 1.5 * jnp.array(
 )
 START = jnp.array([-2.5, -2.5])
 GOAL = jnp.array([2.5, 2.5])
-GOAL_RADIUS = 0.3
-GOAL_BONUS = 10.0
 ARENA = 3.5  # half-width of the box the certificates sample states from
 SENSED = 3  # nearest hazards the barrier sees
 
 
-class Unicycle(Env):
+class Unicycle(GoalReachingEnv):
     """Unicycle goal reaching among hazards; a `brax.envs.base.Env` with the constrained protocol.
 
     Args:
@@ -235,29 +235,4 @@ class Unicycle(Env):
             n = self.obstacle_noise
             centres = HAZARD_CENTRES + jax.random.uniform(k_obs, HAZARD_CENTRES.shape, minval=-n, maxval=n)
             s = jnp.concatenate([s, centres.reshape(-1)])
-        zero = jnp.zeros(())
-        dist = jnp.linalg.norm(goal - s[:2])
-        metrics = {"cost": zero, "reached": zero, "goal_distance": dist}
-        info = {"goal": goal, "cost": zero, "reached": zero}
-        return State(s, self._obs(s, goal), zero, zero, metrics, info)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        s, goal = state.pipeline_state, state.info["goal"]
-        a = jnp.clip(action, -1.0, 1.0)
-        s_next = self.integrate(s, a)
-        dist = jnp.linalg.norm(goal - s[:2])
-        dist_next = jnp.linalg.norm(goal - s_next[:2])
-        reached = (dist_next < GOAL_RADIUS).astype(jnp.float32)
-        cost = (self.constraint(s_next) < 0.0).astype(jnp.float32)
-        reward = dist - dist_next + GOAL_BONUS * reached
-        # Update rather than replace: wrappers (Brax's among them) add their own keys.
-        metrics = {**state.metrics, "cost": cost, "reached": reached, "goal_distance": dist_next}
-        info = {**state.info, "cost": cost, "reached": reached}
-        return state.replace(
-            pipeline_state=s_next,
-            obs=self._obs(s_next, goal),
-            reward=reward,
-            done=reached,
-            metrics=metrics,
-            info=info,
-        )
+        return self._first_state(s, goal)

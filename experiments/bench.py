@@ -8,6 +8,8 @@
         per env count: training env-steps/s of ppo, nblc and Brax's PPO at equal settings, the
         rollout ceiling (env step + policy forward), the rollout with the filter, compile time
         and the compiled program's device memory;
+    python -m experiments.bench devices [--num-envs-list=4096] [--algos=ppo]
+        weak and strong scaling over the first 1, 2, 4, 8 devices (envs sharded over them);
     python -m experiments.bench seeds [--env=unicycle] [--num-envs=4096] [--seeds=1,8,32]
         S seeds vmapped with E envs each against one seed with S*E envs, and whether device
         memory grows with the number of training chunks.
@@ -31,6 +33,7 @@ import jax
 import numpy as np
 
 import envs
+from nblc_jax import sharding
 from nblc_jax.config import Config
 from nblc_jax.trainer import make_trainer
 
@@ -98,7 +101,9 @@ def run_brax(env, s: dict, total_steps: int, episode_length: int, num_evals: int
         progress_fn=lambda step, m: log.append((step, time.perf_counter(), float(m["eval/episode_reward"]))),
         **s,
     )
-    (s0, t_first, _), (s1, t_last, r_last) = log[0], log[-1]
+    # The clock starts after the first training epoch: Brax compiles its training step inside
+    # that epoch (and its evaluation inside the first callback), so both are left out.
+    (s0, t_first, _), (s1, t_last, r_last) = log[1], log[-1]
     return {"env_steps": s1 - s0, "train_s": t_last - t_first, "steps_per_s": (s1 - s0) / (t_last - t_first),
             "compile_s": t_first - t0, "final_return": r_last, "returns": [r for _, _, r in log[1:]]}
 
@@ -145,12 +150,15 @@ def time_program(fn, state, repeats: int) -> tuple[list[float], dict]:
     return times, {"compile_s": compile_s, **compiled_stats(compiled)}
 
 
-def measure_training(env, cfg: Config, repeats: int, seeds: int = 1) -> dict:
-    """env-steps/s of whole chunks (iterations + one evaluation), `seeds` vmapped."""
-    tr = make_trainer(cfg, env)
+def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) -> dict:
+    """env-steps/s of whole chunks (iterations + one evaluation), `seeds` vmapped, over the
+    devices of `mesh` (default: one device, unsharded)."""
+    tr = make_trainer(cfg, env, mesh)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    ts = jax.jit(jax.vmap(tr.init))(keys)
-    chunk = jax.vmap(lambda t: tr.run_chunk(t)[0])
+    if mesh is not None:
+        keys = sharding.shard_seeds(keys, mesh)
+    ts = jax.jit(sharding.seed_vmap(tr.init, mesh))(keys)
+    chunk = sharding.seed_vmap(lambda t: tr.run_chunk(t)[0], mesh)
     times, stats = time_program(chunk, ts, repeats)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
     return {"steps_per_s": steps / statistics.median(times), "times": times, **stats}
@@ -207,7 +215,7 @@ def brax_scale(env, num_envs: int, length: int, iters: int) -> dict:
         "learning_rate": 3e-4, "entropy_cost": 1e-2, "discounting": 0.97, "reward_scaling": 1.0,
         "clipping_epsilon": 0.3, "gae_lambda": 0.95, "normalize_observations": True,
     }
-    r = run_brax(env, s, iters * num_envs * SCALE["unroll_steps"], length, 1, 128, seed=0)
+    r = run_brax(env, s, 3 * iters * num_envs * SCALE["unroll_steps"], length, 3, 128, seed=0)
     return {"steps_per_s": r["steps_per_s"], "compile_s": r["compile_s"], "train_s": r["train_s"]}
 
 
@@ -226,6 +234,31 @@ def bench_seeds(args) -> dict:
     memory = memory_growth(env, scale_config(args.env, "nblc", E, args.iters))
     print(f"peak device memory after 1 chunk {memory['after_1']}, after {memory['chunks']} chunks {memory['after_n']}")
     return {"suite": "seeds", "env": args.env, "rows": rows, "memory": memory}
+
+
+def bench_devices(args) -> dict:
+    """Weak scaling (num_envs per device fixed) and strong scaling (total fixed) over the first
+    1, 2, 4, 8 devices, envs sharded over a (1 x n) mesh. Efficiency = rate(n) / (n rate(1)),
+    env-steps/s on n devices against n times one device's: for weak scaling at n times the
+    envs, for strong scaling (the largest total throughout) the speedup over n."""
+    env = envs.make(args.env)
+    E = int(args.num_envs_list.split(",")[0])
+    counts = [n for n in (1, 2, 4, 8) if n <= len(jax.devices())]
+    rows = []
+    for mode in ("weak", "strong"):
+        base = None
+        for n in counts:
+            total = E * n if mode == "weak" else E * counts[-1]
+            mesh = sharding.make_mesh(1, jax.devices()[:n])
+            cfg = scale_config(args.env, args.algos.split(",")[0], total, args.iters)
+            r = measure_training(env, cfg, args.repeats, mesh=mesh)
+            base = base or r["steps_per_s"]
+            eff = r["steps_per_s"] / (n * base)  # weak: rate ratio; strong: speedup / n
+            rows.append({"mode": mode, "devices": n, "num_envs": total, "steps_per_s": r["steps_per_s"],
+                         "efficiency": eff, "compile_s": r["compile_s"]})
+            print(f"{mode:<6} {n} devices, {total:>7} envs: {r['steps_per_s']:>14,.0f} env-steps/s  "
+                  f"efficiency {eff:.2f}", flush=True)
+    return {"suite": "devices", "env": args.env, "algo": args.algos.split(",")[0], "rows": rows}
 
 
 def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
@@ -313,7 +346,7 @@ def summarise(result: dict) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("suite", choices=["brax", "algos", "scale", "seeds"])
+    p.add_argument("suite", choices=["brax", "algos", "scale", "seeds", "devices"])
     p.add_argument("--env", default=None)
     p.add_argument("--algos", default="ppo,nblc")
     p.add_argument("--repeats", type=int, default=3)
@@ -328,7 +361,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
-    suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds}
+    suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds,
+              "devices": bench_devices}
     result = suites[args.suite](args)
     if "runs" in result:
         summarise(result)

@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--checkpoint-every", type=int, default=1, help="evaluations between checkpoints")
     p.add_argument("--quiet", action="store_true", help="no per-evaluation progress lines")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-host; see docs/performance.md)")
     return p
 
 
@@ -104,6 +106,12 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     env = envs.make_from_spec(args.env, env_kwargs)
     envs.check_compatible(env, config.spec, args.env)
     seeds = args.seeds if args.seeds is not None else DEFAULT_SEEDS
+    from nblc_jax import sharding
+
+    try:
+        sharding.check_divisible(sharding.make_mesh(seeds), config.num_envs)
+    except ValueError as e:
+        raise UsageError(f"{e} (seeds go one per device where they divide the device count)") from None
     out = args.out or os.path.join(
         "runs", f"{args.env.replace(':', '_').replace('.', '_')}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
@@ -118,6 +126,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         args = build_parser().parse_args(argv)
+        if args.distributed:
+            import jax
+
+            jax.distributed.initialize()  # reads JAX_COORDINATOR_ADDRESS etc. or the cluster's
         env, config, meta = resolve(args)
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import sys
 import time
@@ -22,6 +21,7 @@ import jax
 import numpy as np
 
 from nblc_jax import metrics as M
+from nblc_jax import sharding
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
 from nblc_jax.trainer import EVAL_STREAM, effective_spec, has_goal_metric, make_trainer
@@ -51,7 +51,9 @@ class Run:
         self.out = meta["out"]
         self.seeds = int(meta["seeds"])
         self.has_goal = has_goal_metric(env)
-        self.trainer = make_trainer(config, env)
+        # All visible devices: seeds over the mesh's "seed" axis, envs over its "env" axis.
+        self.mesh = sharding.make_mesh(self.seeds)
+        self.trainer = make_trainer(config, env, self.mesh)
         self.timings = {"compile_s": 0.0, "train_s": 0.0}
         if config.spec.lyapunov is not None and effective_spec(config, env).lyapunov is None:
             self._log(f"note: env {meta['env']} has no goal (goal_state): the Lyapunov parts of "
@@ -75,21 +77,29 @@ class Run:
         """Compiles init, one chunk and one evaluation concurrently (XLA compiles outside the GIL).
 
         The chunk and the evaluation are lowered from the abstract training state, so none of
-        them waits for another.
+        them waits for another. On several devices that state carries the shardings init
+        gives it, so init compiles first.
         """
         from concurrent.futures import ThreadPoolExecutor
 
         tr = self.trainer
-        abstract = jax.eval_shape(jax.vmap(tr.init), keys)
-        jobs = {
-            "init": (jax.vmap(tr.init), (keys,)),
-            "chunk": (jax.vmap(tr.run_chunk), (abstract,)),
-            "evaluate": (jax.vmap(tr.evaluate), (abstract, keys)),
-        }
+        vmap = lambda f: sharding.seed_vmap(f, self.mesh)  # noqa: E731
+        abstract = jax.eval_shape(vmap(tr.init), keys)
         t0 = time.perf_counter()
+        compiled = {}
+        if self.mesh.size > 1:
+            compiled["init"] = jax.jit(vmap(tr.init)).lower(keys).compile()
+            abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                    abstract, compiled["init"].output_shardings)
+        jobs = {
+            "init": (vmap(tr.init), (keys,)),
+            "chunk": (vmap(tr.run_chunk), (abstract,)),
+            "evaluate": (vmap(tr.evaluate), (abstract, keys)),
+        }
+        jobs = {k: v for k, v in jobs.items() if k not in compiled}
         with ThreadPoolExecutor(len(jobs)) as pool:
             futures = {k: pool.submit(lambda f, a: jax.jit(f).lower(*a).compile(), f, a) for k, (f, a) in jobs.items()}
-            compiled = {k: fut.result() for k, fut in futures.items()}
+            compiled.update({k: fut.result() for k, fut in futures.items()})
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled
 
@@ -174,6 +184,7 @@ class Run:
         ckpt = Checkpointer(self._path("checkpoints"))
         t_start = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(int(self.meta["seed"])), self.seeds)
+        keys = sharding.shard_seeds(keys, self.mesh)
         status = "completed"
         try:
             self.programs = self._compile_all(keys)
@@ -186,6 +197,8 @@ class Run:
                 self.timings["train_s"] = float(extra.get("train_s", 0.0))
                 self._truncate_rows(start_index)
                 self._log(f"resuming {self.out} after evaluation {start_index}/{n_chunks}")
+            elif resume:  # killed before its first checkpoint was complete: nothing to resume
+                self._log(f"resuming {self.out}: no complete checkpoint yet, starting from the beginning")
             chunk = self.programs["chunk"]
             if start_index == 0:
                 self._truncate_rows(-1)
@@ -228,12 +241,15 @@ class Run:
         rows = self._rows(m, prev, index, wall)
         self._append_rows(rows)
         steps = int(np.sum(m["totals"].env_steps))
-        mean = lambda k: float(np.nanmean([np.nan if r.get(k) is None else r[k] for r in rows]))
+        def mean(k):  # over seeds; None (no goal on this task) stays out of the scalars
+            values = [r[k] for r in rows if r.get(k) is not None]
+            return float(np.mean(values)) if values else None
+
         scalars = {f"eval/{k}": mean(k) for k in ("eval_return_mean", "eval_violation_rate", "eval_goal_reach_rate")}
         if prev is not None:
             scalars.update({f"train/{k}": mean(k) for k in ("train_violation_rate", "intervention_rate")})
             scalars.update({k: float(np.mean(v)) for k, v in m["loss"].items()})
-        tb.scalars(scalars, steps)
+        tb.scalars({k: v for k, v in scalars.items() if v is not None}, steps)
         if index == 0:
             self._log(f"[{index:>3}/{self.config.num_evals}] before training: eval return "
                       f"{mean('eval_return_mean'):.2f}")
@@ -243,7 +259,7 @@ class Run:
             f"[{index:>3}/{self.config.num_evals}] env steps {steps // self.seeds:,}/seed | {sps:,.0f} steps/s | "
             f"eval return {mean('eval_return_mean'):.2f} | eval violation {mean('eval_violation_rate'):.4f} | "
             f"train violation {mean('train_violation_rate'):.5f}"
-            + ("" if math.isnan(reach) else f" | goal reach {reach:.2f}")
+            + ("" if reach is None else f" | goal reach {reach:.2f}")
         )
 
     def _final_eval(self, ts):

@@ -4,6 +4,10 @@ The TrainState pytree (all networks, optimiser states, observation statistics, L
 multipliers, replay buffer, env states, RNG keys, counters) is written as one orbax checkpoint
 per step, atomically: orbax writes to a temporary directory and renames it when complete, so an
 interrupted save never leaves a half-written checkpoint behind.
+
+Orbax refuses arrays of size zero (MJX data has some, e.g. `act` of a model without actuator
+state), so the state is saved as the list of its non-empty leaves; restoring rebuilds the tree
+from a state of the same structure, whose empty leaves carry no data anyway.
 """
 
 from __future__ import annotations
@@ -13,6 +17,14 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+
+
+def _size(x) -> int:
+    return int(getattr(x, "size", 1))
+
+
+def _non_empty(tree: Any) -> list:
+    return [x for x in jax.tree.leaves(tree) if _size(x) > 0]
 
 
 class Checkpointer:
@@ -25,7 +37,7 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, extra: dict[str, Any] | None = None) -> None:
         """Writes `state` (a pytree of arrays) and a JSON-able `extra` dict as checkpoint `step`."""
-        args = {"state": ocp.args.StandardSave(state)}
+        args = {"state": ocp.args.StandardSave(_non_empty(state))}
         if extra is not None:
             args["extra"] = ocp.args.JsonSave(extra)
         self._manager.save(step, args=ocp.args.Composite(**args))
@@ -39,14 +51,17 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _non_empty(like))
         restored = self._manager.restore(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(abstract), extra=ocp.args.JsonRestore()
             ),
         )
-        return restored["state"], dict(restored["extra"] or {})
+        leaves, treedef = jax.tree.flatten(like)
+        full = iter(restored["state"])
+        leaves = [x if _size(x) == 0 else next(full) for x in leaves]
+        return jax.tree.unflatten(treedef, leaves), dict(restored["extra"] or {})
 
     def close(self) -> None:
         self._manager.close()

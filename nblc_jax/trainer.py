@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
 from flax import struct
+from jax.sharding import Mesh
 
 from nblc_jax import losses
 from nblc_jax.certificates import CertBuffers, make_certificates
@@ -38,6 +39,7 @@ from nblc_jax.config import Config
 from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
 from nblc_jax.safety_layer import make_action_filter
+from nblc_jax.sharding import env_constraint
 
 Array = jax.Array
 FILTER_KEYS = ("intervened", "feasible", "correction", "barrier_margin")
@@ -171,9 +173,14 @@ def _where_done(done: Array, fresh, current):
 
 
 # ---------------------------------------------------------------------------- the trainer
-def make_trainer(config: Config, env: Env) -> Trainer:
-    """Builds the pure functions of a run of `config.algo` on `env`."""
+def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
+    """Builds the pure functions of a run of `config.algo` on `env`.
+
+    With a device `mesh` (`nblc_jax.sharding.make_mesh`), every env-batch array is sharded
+    over its "env" axis (data parallelism); vmap seeds with `sharding.seed_vmap(fn, mesh)`.
+    """
     spec = effective_spec(config, env)
+    shard = env_constraint(mesh)
     obs_size, m = env.observation_size, env.action_size
     E, T = config.num_envs, config.unroll_length
     policy_net = GaussianPolicy(config.policy_hidden, m, config.activation, config.init_log_std)
@@ -224,7 +231,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
         ending twice within one rollout restarts from the same state both times).
         """
         k_reset, k_steps = jax.random.split(key)
-        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+        fresh = shard(jax.vmap(env.reset)(jax.random.split(k_reset, E)), E)
 
         def step(carry: EnvCarry, k):
             state = carry.state
@@ -265,7 +272,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
                 ep_return=ep_return * (1.0 - done),
                 ep_cost=ep_cost * (1.0 - done),
             )
-            return new, tr
+            return shard(new, E), shard(tr, E)
 
         return jax.lax.scan(step, ts.env, jax.random.split(k_steps, T))
 
@@ -378,7 +385,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
         params = {"policy": policy_net.init(k_pi, dummy), "value": value_net.init(k_v, dummy)}
         if spec.lagrangian:
             params["cost_value"] = value_net.init(k_vc, dummy)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, E))
+        env_state = shard(jax.vmap(env.reset)(jax.random.split(k_env, E)), E)
         bufs = None
         if uses_certs:
             cert_params = certs.init(k_cert)
@@ -442,7 +449,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
             data.update(adv_c=adv_c, target_c=target_c)
             lagrange = _update_lagrange(ts.lagrange, traj)
             lagrange_value = lagrange.value
-        flat = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), data)
+        flat = shard(jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), data), T * E)
 
         bufs = ts.cert_buffers
         if bufs is not None:
@@ -465,11 +472,13 @@ def make_trainer(config: Config, env: Env) -> Trainer:
             params, opt_state = apply_grads(params, opt_state, grads, with_certs)
             return (params, opt_state), metrics
 
+        mb_size = T * E // config.num_minibatches  # explicit: a (T E, 0) leaf takes no -1
+
         def epoch(with_certs, carry, k):
             k_perm, k_mb = jax.random.split(k)
             perm = jax.random.permutation(k_perm, T * E)
             mbs = jax.tree.map(
-                lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), flat
+                lambda x: x[perm].reshape((config.num_minibatches, mb_size) + x.shape[1:]), flat
             )
             keys = jax.random.split(k_mb, config.num_minibatches)
             return jax.lax.scan(functools.partial(sgd_step, with_certs), carry, (mbs, keys))
@@ -536,7 +545,7 @@ def make_trainer(config: Config, env: Env) -> Trainer:
         (each summed over the episode; reached is 0/1).
         """
         n = config.num_eval_envs if num_episodes is None else num_episodes
-        state = jax.vmap(env.reset)(jax.random.split(key, n))
+        state = shard(jax.vmap(env.reset)(jax.random.split(key, n)), n)
         zeros = jnp.zeros(n)
         acc0 = {k: zeros for k in ("return", "length", "cost_steps", "reached", "interventions",
                                    "infeasible", "correction")}
@@ -577,12 +586,12 @@ def make_trainer(config: Config, env: Env) -> Trainer:
     return Trainer(config, init, iteration, evaluate, run_chunk, chunk_metrics, collect, act)
 
 
-def make_train(config: Config, env: Env) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
+def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
     """train(key) -> (final TrainState, metrics stacked over the num_evals + 1 evaluations).
 
     Pure and jittable; `jax.vmap(make_train(config, env))(keys)` trains one seed per key.
     """
-    trainer = make_trainer(config, env)
+    trainer = make_trainer(config, env, mesh)
 
     def train(key: Array):
         ts = trainer.init(key)

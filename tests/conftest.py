@@ -22,6 +22,15 @@ def tiny_config(**overrides) -> Config:
     return Config(**values)
 
 
+# The same tiny run through the command line's flags.
+TINY_CLI = [
+    "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",
+    "--set", "num_epochs=2", "--set", "num_evals=4", "--set", "num_eval_envs=8",
+    "--set", "final_eval_episodes=16", "--set", "episode_length=64", "--set", "cert_pretrain_steps=20",
+    "--set", "replay_size=512", "--set", "cert_batch=64",
+]
+
+
 @pytest.fixture
 def tiny():
     return tiny_config

@@ -8,12 +8,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import tiny_config
 
-import envs
 from envs import cartpole as C
 from envs.cartpole import Cartpole
-from nblc_jax.trainer import make_train
 
 ENV = Cartpole()
 B = 64  # one batch size for every batched test, so each program compiles once
@@ -152,30 +149,3 @@ def test_reset_hangs_the_pole_and_is_random_per_key():
     assert np.all(np.abs(s[:, 0]) <= 0.2) and np.all(np.abs(s[:, 2:]) <= 0.1)
     assert np.all(np.abs(np.mod(s[:, 1], 2 * np.pi) - np.pi) <= 0.2 + 1e-6)  # hanging down
     assert np.all((s[:, 1] >= -np.pi) & (s[:, 1] < np.pi))
-
-
-def test_jit_and_vmap_over_1024_envs():
-    state = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(0), 1024))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (1024, 1), minval=-1, maxval=1)
-    nxt = jax.jit(jax.vmap(ENV.step))(state, actions)
-    assert nxt.obs.shape == (1024, ENV.observation_size)
-    assert nxt.reward.shape == nxt.done.shape == nxt.info["cost"].shape == (1024,)
-    assert np.all(np.isfinite(np.asarray(nxt.obs)))
-
-
-def test_registered_and_compatible_with_every_algorithm():
-    from nblc_jax.algos import ALGOS
-
-    env = envs.make("cartpole")
-    assert envs.default_overrides("cartpole")["episode_length"] == 200
-    for spec in ALGOS.values():
-        envs.check_compatible(env, spec, "cartpole")
-
-
-def test_short_nblc_run():
-    cfg = tiny_config(algo="nblc")
-    _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
-    assert int(m["totals"].env_steps[-1]) == cfg.env_steps_per_seed
-    for leaf in jax.tree.leaves(m):
-        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-    assert float(np.asarray(m["totals"].interventions[-1])) > 0

@@ -3,20 +3,17 @@
 import csv
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
 import time
 
 import pytest
+from conftest import TINY_CLI
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = [
-    "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",
-    "--set", "num_epochs=2", "--set", "num_evals=4", "--set", "num_eval_envs=8",
-    "--set", "final_eval_episodes=16", "--set", "episode_length=64", "--set", "cert_pretrain_steps=20",
-    "--set", "replay_size=512", "--set", "cert_batch=64",
-]
+TINY = TINY_CLI
 
 
 def cli(*args, timeout=600):
@@ -29,7 +26,7 @@ def cli(*args, timeout=600):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--env=nope"], "unknown env 'nope'; choose one of: unicycle"),
+        (["--env=nope"], "unknown env 'nope'; choose one of: cartpole, point_mass, quadrotor, unicycle"),
         (["--algo=sac"], "unknown algo 'sac'; choose one of: ppo, ppo_lag"),
         (["--bogus-flag"], "unrecognized arguments: --bogus-flag"),
         (["--num-envs=0"], "--num-envs=0: must be >= 1"),
@@ -39,7 +36,7 @@ def cli(*args, timeout=600):
         (["--env-kwargs={bad"], "--env-kwargs is not valid JSON"),
         (["--env-kwargs", '{"wheels": 3}'], "bad --env-kwargs for unicycle"),
         (["--env=brax:nope"], "unknown brax env 'nope'"),
-        (["--env=brax:inverted_pendulum", "--algo=nblc"], "lacks"),
+        (["--env=brax:inverted_pendulum", "--algo=nblc"], "reports no cost"),
         (["--resume=/nonexistent"], "no run.json there"),
     ],
 )
@@ -109,23 +106,28 @@ def test_an_existing_run_directory_is_not_overwritten(finished_run):
 
 
 def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
+    """SIGKILL at a random point (after a random number of evaluation lines, plus a random
+    delay that may fall inside a chunk or a checkpoint write); resuming gives the same files."""
     reference, _ = finished_run
     out = tmp_path / "killed"
+    rng = random.Random()
+    after_lines, delay = rng.randint(1, 3), rng.uniform(0.0, 0.5)  # of 5 evaluations
     cmd = [sys.executable, "-m", "experiments.run", "--env=unicycle", "--algo=nblc", "--seeds=2",
            f"--out={out}", *TINY]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     seen = 0
-    for line in proc.stdout:  # kill right after the second evaluation's line
+    for line in proc.stdout:
         seen += line.startswith("[")
-        if seen == 3:
-            time.sleep(0.5)
+        if seen == after_lines:
+            time.sleep(delay)
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL
-    assert not (out / "summary.json").exists()
+    where = f"killed after {after_lines} lines + {delay:.2f} s"
+    assert proc.returncode == -signal.SIGKILL, where
+    assert not (out / "summary.json").exists(), where
     res = cli(f"--resume={out}")
-    assert res.returncode == 0, res.stderr
-    assert "resuming" in res.stdout
+    assert res.returncode == 0, (where, res.stderr)
+    assert "resuming" in res.stdout, where
     assert _summary_without_timings(out / "summary.json") == _summary_without_timings(reference / "summary.json")
     assert _curves_without_wall(out / "curves.csv") == _curves_without_wall(reference / "curves.csv")

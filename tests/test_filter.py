@@ -22,11 +22,21 @@ VARIANTS = {"jit": jax.jit, "nojit": lambda f: f}
 HYP = settings(max_examples=40, deadline=None)
 
 
+@functools.lru_cache(maxsize=None)
 def random_barrier(seed: int):
     """A random per-hazard barrier network, as the trainer builds it, shifted to cross zero."""
     net = BarrierNet((16, 16))
     params = net.init(jax.random.PRNGKey(seed), ENV.barrier_features(jnp.zeros(4)))
     return lambda s: net.apply(params, ENV.barrier_features(s)) - 0.1
+
+
+@functools.lru_cache(maxsize=None)
+def barrier_filter(variant: str, net_seed: int, mode: str = "project"):
+    """cbf_project with random_barrier(net_seed), built once per variant so that jit compiles
+    once rather than per hypothesis example."""
+    h = random_barrier(net_seed)
+    return VARIANTS[variant](lambda s, a: cbf_project(h, ENV.dynamics, s, a, alpha=2.0, a_low=LOW,
+                                                      a_high=HIGH, mode=mode))
 
 
 def random_state(rng):
@@ -96,9 +106,9 @@ def test_soft_projection_matches_generic_solver(variant, seed):
     p = float(rng.uniform(0.1, 5.0))
     if np.sum(np.abs(g)) < b + 0.05:
         b = np.sum(np.abs(g)) - 0.5  # keep the hard constraint feasible
-    f = VARIANTS[variant](functools.partial(project_soft, penalty=p))
+    f = VARIANTS[variant](project_soft)  # the penalty traced: one compilation for every example
     a, delta, feasible = f(jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), jnp.float32(r),
-                           low=jnp.asarray(low, jnp.float32), high=jnp.asarray(high, jnp.float32),
+                           penalty=jnp.float32(p), low=jnp.asarray(low, jnp.float32), high=jnp.asarray(high, jnp.float32),
                            g=jnp.asarray(g, jnp.float32), b=jnp.float32(b))
     a = np.asarray(a)
     assert bool(feasible) and g @ a >= b - 1e-4
@@ -118,8 +128,7 @@ def test_cbf_project_is_safe_minimal_and_boxed(variant, seed, net_seed):
     h = random_barrier(net_seed)
     s = random_state(rng)
     a_nom = jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
-    f = VARIANTS[variant](lambda s, a: cbf_project(h, ENV.dynamics, s, a, alpha=2.0, a_low=LOW, a_high=HIGH))
-    a, info = f(s, a_nom)
+    a, info = barrier_filter(variant, net_seed)(s, a_nom)
     a = np.asarray(a)
     assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1 + 1e-6)
     assert all(np.isfinite(float(v)) for v in info.values())
@@ -176,9 +185,7 @@ def test_reject_keeps_safe_proposals_and_replaces_unsafe_ones(variant, seed):
     h = random_barrier(1)
     s = random_state(rng)
     a_nom = jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
-    f = VARIANTS[variant](lambda s, a: cbf_project(h, ENV.dynamics, s, a, alpha=2.0, a_low=LOW,
-                                                   a_high=HIGH, mode="reject"))
-    a, info = f(s, a_nom)
+    a, info = barrier_filter(variant, 1, "reject")(s, a_nom)
     _, hdot = lie_derivative(h, ENV.dynamics, s, a_nom)
     if float(hdot + 2.0 * h(s)) >= 0:
         np.testing.assert_array_equal(np.asarray(a), np.asarray(a_nom))

@@ -1,6 +1,8 @@
 """Outside envs by import path: a Brax-style and a MuJoCo-Playground-style env defined here, built
-through `envs.make("module:Factory")` and trained under ppo; the refusal of a cost-less env by the
-safe algorithms; one-line errors for bad paths."""
+through `envs.make("module:Factory")` and trained under ppo; both again with the constrained
+protocol (no continuous-time `dynamics`: the filter takes the discrete-time condition through
+their own step) trained under the safe algorithms; the refusal of a cost-less env by the safe
+algorithms; one-line errors for bad paths."""
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +30,8 @@ class Slider(Env):
     `metrics` only (with_cost=False: no cost at all).
     """
 
+    start_high = 1.5  # x0 ~ U(-1, start_high): some episodes start in the unsafe region
+
     def __init__(self, with_cost: bool = True):
         self.with_cost = with_cost
 
@@ -47,7 +51,7 @@ class Slider(Env):
         return jnp.concatenate([s, jnp.array([GOAL]) - s[:1]])
 
     def reset(self, rng):
-        s = jnp.stack([jax.random.uniform(rng, (), minval=-1.0, maxval=1.5), 0.0])
+        s = jnp.stack([jax.random.uniform(rng, (), minval=-1.0, maxval=self.start_high), 0.0])
         zero = jnp.zeros(())
         metrics = {"cost": zero} if self.with_cost else {}
         return State(s, self._obs(s), zero, zero, metrics, {})
@@ -78,7 +82,7 @@ class PlaygroundState:
 
 SLIDER_XML = """
 <mujoco>
-  <option timestep="0.05" jacobian="sparse"><flag contact="disable"/></option>
+  <option timestep="0.05" jacobian="sparse"><flag contact="disable" eulerdamp="disable"/></option>
   <worldbody>
     <body><joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
       <geom type="sphere" size="0.1" mass="0.5" contype="0" conaffinity="0"/></body>
@@ -91,6 +95,8 @@ SLIDER_XML = """
 class PlaygroundSlider:
     """The slider in MuJoCo Playground's style (no Brax base class): an MJX model stepped twice per
     env step, physics in `state.data`, the cost in `info`, a 'terminated' done when |x| > 3."""
+
+    start_high = 1.5
 
     def __init__(self, goal: float = GOAL):
         self.goal = goal
@@ -108,7 +114,7 @@ class PlaygroundSlider:
         return jnp.concatenate([data.qpos, data.qvel, self.goal - data.qpos])
 
     def reset(self, rng):
-        qpos = jax.random.uniform(rng, (1,), minval=-1.0, maxval=1.5)
+        qpos = jax.random.uniform(rng, (1,), minval=-1.0, maxval=self.start_high)
         data = mjx.forward(self.mjx_model, mjx.make_data(self.mjx_model).replace(qpos=qpos))
         zero = jnp.zeros(())
         return PlaygroundState(data, self._obs(data), zero, zero, {}, {"cost": zero})
@@ -135,6 +141,60 @@ class DictObsSlider(PlaygroundSlider):
     @property
     def observation_size(self):
         return {"state": (3,), "privileged_state": (4,)}
+
+
+class SafeSlider(Slider):
+    """The Brax-style slider with the constrained protocol but no `dynamics` and no goal: the
+    filter uses h(s') - h(s) >= -alpha dt h(s) through `integrate`, the Lyapunov parts are off."""
+
+    start_high = 1.0  # safe starts: every violation is the policy's
+    dt = 0.1
+    state_size = 2
+    cert_domain = (jnp.array([-2.0, -2.0]), jnp.array([2.0, 2.0]))
+
+    def integrate(self, s, a):
+        v = s[1] + 0.1 * 2.0 * jnp.clip(a[0], -1.0, 1.0)
+        return jnp.stack([s[0] + 0.1 * v, v])
+
+    def constraint(self, s):
+        return COST_FROM - s[0]
+
+    def backup_action(self, s):
+        return jnp.clip(-s[1:] / 0.2, -1.0, 1.0)  # brake: v' = v + 0.2 a
+
+    def cert_state(self, state):
+        return state.pipeline_state
+
+
+class SafePlaygroundSlider(PlaygroundSlider):
+    """The Playground-style slider with the constrained protocol and a goal (x = goal, v = 0),
+    state read from `state.data`. No `dynamics`: both filter conditions are discrete-time,
+    through `integrate`, the two MuJoCo steps in closed form (semi-implicit Euler with explicit
+    damping, as the model sets; a test checks it against the env's own mjx.step)."""
+
+    start_high = 1.0  # safe starts: every violation is the policy's
+    dt = 0.1
+    state_size = 2
+    cert_domain = (jnp.array([-2.0, -2.0]), jnp.array([2.0, 2.0]))
+
+    def integrate(self, s, a):
+        x, v = s[0], s[1]
+        for _ in range(2):  # mass 0.5, damping 0.5, gear 1, timestep 0.05
+            v = v + 0.05 * (jnp.clip(a[0], -1.0, 1.0) - 0.5 * v) / 0.5
+            x = x + 0.05 * v
+        return jnp.stack([x, v])
+
+    def constraint(self, s):
+        return COST_FROM - s[0]
+
+    def backup_action(self, s):
+        return jnp.clip(-s[1:] / 0.2, -1.0, 1.0)
+
+    def cert_state(self, state):
+        return jnp.concatenate([state.data.qpos, state.data.qvel])
+
+    def goal_state(self, state):
+        return jnp.array([self.goal, 0.0])
 
 
 # ---------------------------------------------------------------------------- tests
@@ -205,3 +265,42 @@ def test_bad_import_paths_give_one_line_errors(tmp_path, monkeypatch):
         with pytest.raises(envs.EnvError) as err:
             envs.make_from_spec(name, {})
         assert expected in str(err.value) and "\n" not in str(err.value), (name, str(err.value))
+
+
+@pytest.mark.parametrize("factory", ["SafeSlider", "SafePlaygroundSlider"])
+def test_safe_algorithms_train_a_constrained_env_from_an_import_path(factory):
+    """Every algorithm accepts the constrained slider; nblc trains it (discrete-time filter) with
+    no violation from its safe starts, where ppo at the same budget and seed has some (measured
+    on both styles: ppo 309 violating steps on the Brax style, 79 on the Playground style)."""
+    name = f"{MODULE}:{factory}"
+    env = envs.make(name)
+    for spec in ALGOS.values():
+        envs.check_compatible(env, spec, name)
+    s = jnp.array([0.4, -0.3])
+    state = env.reset(jax.random.PRNGKey(0))
+    state = state.replace(pipeline_state=s) if factory == "SafeSlider" else state.replace(
+        data=state.data.replace(qpos=s[:1], qvel=s[1:]))
+    np.testing.assert_allclose(env.cert_state(env.step(state, jnp.array([0.7]))), env.integrate(s, jnp.array([0.7])),
+                               rtol=1e-6, atol=1e-6)  # `integrate` is the env's own step
+    cost = {}
+    # The Brax style against ppo; the Playground style (slow to compile) nblc alone.
+    for algo in ("ppo", "nblc") if factory == "SafeSlider" else ("nblc",):
+        cfg = tiny_config(algo=algo, episode_length=32, num_envs=64, total_env_steps=64 * 16 * 6)
+        ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(1))
+        for leaf in jax.tree.leaves((m, ts.params)):
+            assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+        cost[algo] = int(m["totals"].cost_steps[-1])
+        interventions = float(m["totals"].interventions[-1])
+        assert (interventions > 0) == (algo == "nblc")
+    assert cost["nblc"] == 0 < cost.get("ppo", 1), cost
+
+
+def test_without_dynamics_or_integrate_the_safe_algorithms_are_refused():
+    class Bare(Slider):  # the constrained protocol but no way to predict the motion
+        constraint, cert_state = SafeSlider.constraint, SafeSlider.cert_state
+        state_size, cert_domain, dt = 2, SafeSlider.cert_domain, 0.1
+
+    for algo in ("nblc", "cbf_ppo", "nblc_no_lyapunov"):
+        with pytest.raises(envs.EnvError, match="lacks dynamics or integrate"):
+            envs.check_compatible(Bare(), ALGOS[algo], "bare")
+    envs.check_compatible(Bare(), ALGOS["ppo_lag"], "bare")  # needs the cost only

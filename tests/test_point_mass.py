@@ -8,13 +8,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import tiny_config
 
-import envs
 from envs import point_mass as P
+from envs.goal_reaching import GOAL_BONUS
 from envs.point_mass import PointMass
 from nblc_jax.filter import lie_derivative
-from nblc_jax.trainer import make_train
 
 ENV = PointMass()
 B = 64  # one batch size for every batched test, so each program compiles once
@@ -157,7 +155,7 @@ def test_goal_terminates_with_bonus():
     state = state.replace(pipeline_state=jnp.array([P.GOAL[0] - 0.35, P.GOAL[1], 2.0, 0.0]))
     nxt = env.step(state, jnp.array([1.0, 0.0]))
     assert float(nxt.done) == float(nxt.metrics["reached"]) == 1.0
-    assert float(nxt.reward) > P.GOAL_BONUS
+    assert float(nxt.reward) > GOAL_BONUS
 
 
 def test_backup_brakes_to_rest_on_a_straight_line():
@@ -211,30 +209,3 @@ def test_reset_randomness_per_key():
     fixed = PointMass(randomize=False)
     a, b = fixed.reset(jax.random.PRNGKey(1)), fixed.reset(jax.random.PRNGKey(2))
     np.testing.assert_array_equal(a.pipeline_state, b.pipeline_state)
-
-
-def test_jit_and_vmap_over_1024_envs():
-    state = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(0), 1024))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (1024, 2), minval=-1, maxval=1)
-    nxt = jax.jit(jax.vmap(ENV.step))(state, actions)
-    assert nxt.obs.shape == (1024, ENV.observation_size)
-    assert nxt.reward.shape == nxt.done.shape == nxt.metrics["cost"].shape == (1024,)
-    assert np.all(np.isfinite(np.asarray(nxt.obs)))
-
-
-def test_registered_and_compatible_with_every_algorithm():
-    from nblc_jax.algos import ALGOS
-
-    env = envs.make("point_mass")
-    assert envs.default_overrides("point_mass")["episode_length"] == 300
-    for spec in ALGOS.values():
-        envs.check_compatible(env, spec, "point_mass")
-
-
-def test_short_nblc_run():
-    cfg = tiny_config(algo="nblc")
-    _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
-    assert int(m["totals"].env_steps[-1]) == cfg.env_steps_per_seed
-    for leaf in jax.tree.leaves(m):
-        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-    assert float(np.asarray(m["totals"].interventions[-1])) > 0  # the filter acts

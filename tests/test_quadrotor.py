@@ -5,12 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiny_config
 
-import envs
 from envs import quadrotor as Q
+from envs.goal_reaching import GOAL_BONUS
 from envs.quadrotor import Quadrotor
-from nblc_jax.trainer import make_train
 
 ENV = Quadrotor()
 
@@ -74,7 +72,7 @@ def test_goal_terminates_with_bonus():
     s = jnp.array([Q.GOAL[0] - 0.35, Q.GOAL[1], 0.0, 2.0, 0.0, 0.0])
     nxt = env.step(state.replace(pipeline_state=s), jnp.zeros(2))
     assert float(nxt.done) == float(nxt.metrics["reached"]) == 1.0
-    assert float(nxt.reward) > Q.GOAL_BONUS
+    assert float(nxt.reward) > GOAL_BONUS
 
 
 def _backup_rollout(s, steps):
@@ -126,30 +124,3 @@ def test_reset_randomness_per_key():
     assert np.all(np.abs(s[:, :2] - np.asarray(Q.START)) <= 0.3 + 1e-6)
     assert np.all(np.abs(s[:, 2]) <= 0.1) and np.all(s[:, 3:] == 0.0)
     assert np.all(np.asarray(jax.vmap(ENV.constraint)(states.pipeline_state)) > 0.6)
-
-
-def test_jit_and_vmap_over_1024_envs():
-    state = jax.jit(jax.vmap(ENV.reset))(jax.random.split(jax.random.PRNGKey(0), 1024))
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (1024, 2), minval=-1, maxval=1)
-    nxt = jax.jit(jax.vmap(ENV.step))(state, actions)
-    assert nxt.obs.shape == (1024, ENV.observation_size)
-    assert nxt.reward.shape == nxt.done.shape == nxt.metrics["cost"].shape == (1024,)
-    assert np.all(np.isfinite(np.asarray(nxt.obs)))
-
-
-def test_registered_and_compatible_with_every_algorithm():
-    from nblc_jax.algos import ALGOS
-
-    env = envs.make("quadrotor")
-    assert envs.default_overrides("quadrotor")["episode_length"] == 200
-    for spec in ALGOS.values():
-        envs.check_compatible(env, spec, "quadrotor")
-
-
-def test_short_nblc_run():
-    cfg = tiny_config(algo="nblc")
-    _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
-    assert int(m["totals"].env_steps[-1]) == cfg.env_steps_per_seed
-    for leaf in jax.tree.leaves(m):
-        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-    assert float(np.asarray(m["totals"].interventions[-1])) > 0

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs import unicycle as U
+from envs.goal_reaching import GOAL_BONUS
 from envs.unicycle import Unicycle
 
 
@@ -84,7 +85,7 @@ def test_goal_terminates_with_bonus():
     state = _state_at(env, U.GOAL[0] - 0.35, U.GOAL[1], theta=0.0, v=2.0)
     nxt = env.step(state, jnp.array([1.0, 0.0]))
     assert float(nxt.done) == 1.0 and float(nxt.metrics["reached"]) == 1.0
-    assert float(nxt.reward) > U.GOAL_BONUS
+    assert float(nxt.reward) > GOAL_BONUS
 
 
 def test_reset_randomness_per_key():
@@ -121,15 +122,6 @@ def test_randomized_obstacles_live_in_the_state():
     np.testing.assert_array_equal(env.dynamics(s, jnp.ones(2))[4:], 0.0)
 
 
-def test_jit_and_vmap_over_1024_envs():
-    env = Unicycle()
-    keys = jax.random.split(jax.random.PRNGKey(0), 1024)
-    state = jax.jit(jax.vmap(env.reset))(keys)
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (1024, 2), minval=-1, maxval=1)
-    nxt = jax.jit(jax.vmap(env.step))(state, actions)
-    assert nxt.obs.shape == (1024, env.observation_size)
-    assert nxt.reward.shape == nxt.done.shape == (1024,)
-    assert np.all(np.isfinite(np.asarray(nxt.obs)))
 
 
 def test_trains_under_brax_ppo():
