@@ -22,6 +22,19 @@ def tiny_config(**overrides) -> Config:
     return Config(**values)
 
 
+def mujoco_data(model, s, a):
+    """MuJoCo's own (C, float64) data of `model` at state s = (qpos, qvel) with ctrl a, forward
+    dynamics computed: the reference the MJX tasks are tested against."""
+    import mujoco
+    import numpy as np
+
+    data = mujoco.MjData(model)
+    s = np.asarray(s, np.float64)
+    data.qpos[:], data.qvel[:], data.ctrl[:] = s[: model.nq], s[model.nq :], np.asarray(a, np.float64)
+    mujoco.mj_forward(model, data)
+    return model, data
+
+
 # The same tiny run through the command line's flags.
 TINY_CLI = [
     "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import mujoco_data
 
 from envs import cartpole as C
 from envs.cartpole import Cartpole
@@ -27,12 +28,7 @@ def _states(key, k=B, high=ENV.cert_domain[1].at[1].set(2.3)):
 
 
 def _mujoco_data(s, a):
-    """MuJoCo's own (C, float64) data at state s with ctrl a, forward dynamics computed."""
-    model = ENV.system.mj_model
-    data = mujoco.MjData(model)
-    data.qpos[:], data.qvel[:], data.ctrl[:] = s[:2], s[2:], a
-    mujoco.mj_forward(model, data)
-    return model, data
+    return mujoco_data(ENV.system.mj_model, s, a)
 
 
 def test_dynamics_are_mujocos_forward():

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import mujoco_data
 
 from envs import point_mass as P
 from envs.goal_reaching import GOAL_BONUS
@@ -28,15 +29,11 @@ def _states(key, k=B):
 
 
 def _mujoco_data(s, a, timestep=None):
-    """MuJoCo's own (C, float64) data at state s with ctrl a, forward dynamics computed."""
     model = ENV.system.mj_model
     if timestep is not None:
         model = mujoco.MjModel.from_xml_string(P.XML)  # a private copy to change the timestep of
         model.opt.timestep = timestep
-    data = mujoco.MjData(model)
-    data.qpos[:], data.qvel[:], data.ctrl[:] = s[:2], s[2:], a
-    mujoco.mj_forward(model, data)
-    return model, data
+    return mujoco_data(model, s, a)
 
 
 def test_dynamics_are_mujocos_forward_and_a_damped_point_mass():
