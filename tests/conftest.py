@@ -35,6 +35,52 @@ def mujoco_data(model, s, a):
     return model, data
 
 
+def mujoco_step(model, s, a, n_substeps):
+    """The state (qpos, qvel) after n_substeps of MuJoCo's own mj_step from s with ctrl a."""
+    import mujoco
+    import numpy as np
+
+    model, data = mujoco_data(model, s, a)
+    for _ in range(n_substeps):
+        mujoco.mj_step(model, data)
+    return np.concatenate([data.qpos, data.qvel])
+
+
+def euler_step_error(env, s, a, n_substeps):
+    """(|q - f|, |q - (f + dt c df/dt)|) over a batch, q = (integrate(s, a) - s) / dt.
+
+    For n semi-implicit Euler substeps, q = f + dt c * df/dt + O(dt^2), df/dt = J_f f along the
+    flow (a jvp through MJX), c = (n + 1) / 2n on positions and (n - 1) / 2n on velocities: the
+    first-order term should account for the step's whole deviation from f but a small remainder.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    quotient = (jax.vmap(env.integrate)(s, a) - s) / env.dt
+    f = jax.vmap(env.dynamics)(s, a)
+    along_flow = lambda s, a, f: jax.jvp(lambda s: env.dynamics(s, a), (s,), (f,))[1]  # noqa: E731
+    f_dot = jax.jit(jax.vmap(along_flow))(s, a, f)
+    n, nv = n_substeps, s.shape[-1] // 2
+    c = jnp.repeat(jnp.array([(n + 1) / (2 * n), (n - 1) / (2 * n)]), nv)
+    return float(jnp.linalg.norm(quotient - f)), float(jnp.linalg.norm(quotient - (f + env.dt * c * f_dot)))
+
+
+def lapack_calls(env, s, a):
+    """How many of the lowered batched step, dynamics and dynamics-Jacobian programs mention
+    LAPACK (lowered only, never compiled)."""
+    import re
+
+    import jax
+
+    state = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), s.shape[0]))
+    programs = [
+        jax.jit(jax.vmap(env.step)).lower(state, a),
+        jax.jit(jax.vmap(env.dynamics)).lower(s, a),
+        jax.jit(jax.vmap(jax.jacrev(env.dynamics, argnums=(0, 1)))).lower(s, a),
+    ]
+    return sum(bool(re.search("lapack", p.as_text(), re.IGNORECASE)) for p in programs)
+
+
 # The same tiny run through the command line's flags.
 TINY_CLI = [
     "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",

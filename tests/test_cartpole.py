@@ -1,14 +1,12 @@
 """The cart-pole task: MJX dynamics against MuJoCo's own, track limit, backup, features,
 training."""
 
-import re
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
-from conftest import mujoco_data
+from conftest import euler_step_error, lapack_calls, mujoco_data, mujoco_step
 
 from envs import cartpole as C
 from envs.cartpole import Cartpole
@@ -27,15 +25,11 @@ def _states(key, k=B, high=ENV.cert_domain[1].at[1].set(2.3)):
     return s, jax.random.uniform(ka, (k, 1), minval=-1.0, maxval=1.0)
 
 
-def _mujoco_data(s, a):
-    return mujoco_data(ENV.system.mj_model, s, a)
-
-
 def test_dynamics_are_mujocos_forward():
     s, a = _states(0)
     f = np.asarray(DYNAMICS(s, a))
     for i in range(16):
-        _, data = _mujoco_data(np.asarray(s[i], np.float64), np.asarray(a[i], np.float64))
+        _, data = mujoco_data(ENV.system.mj_model, s[i], a[i])
         ref = np.concatenate([data.qvel, data.qacc])
         np.testing.assert_allclose(f[i], ref, rtol=1e-4, atol=1e-4)
 
@@ -56,42 +50,22 @@ def test_integrate_is_mujocos_own_step_with_the_angle_wrapped():
     s1 = np.asarray(INTEGRATE(s, a))
     assert np.all((s1[:, 1] >= -np.pi) & (s1[:, 1] < np.pi))
     for i in range(8):
-        model, data = _mujoco_data(np.asarray(s[i], np.float64), np.asarray(a[i], np.float64))
-        for _ in range(C.N_SUBSTEPS):
-            mujoco.mj_step(model, data)
-        ref = np.concatenate([data.qpos, data.qvel])
+        ref = mujoco_step(ENV.system.mj_model, s[i], a[i], C.N_SUBSTEPS)
         ref[1] = np.mod(ref[1] + np.pi, 2 * np.pi) - np.pi
         np.testing.assert_allclose(s1[i], ref, rtol=1e-4, atol=1e-4)
 
 
 def test_step_difference_quotient_matches_dynamics_to_first_order():
-    """(integrate(s, a) - s) / dt = f + dt c * df/dt + O(dt^2), df/dt = J_f f along the flow (a jvp
-    through MJX), c = (n + 1) / 2n on positions and (n - 1) / 2n on velocities for n semi-implicit
-    Euler substeps: that first-order term accounts for the step's whole deviation from f but a
-    second-order remainder."""
+    """The step deviates from f by semi-implicit Euler's first-order term and a remainder
+    (conftest.euler_step_error)."""
     s, a = _states(2, high=jnp.array([C.X_MAX, 2.3, 2.0, 5.0]))
-    quotient = (INTEGRATE(s, a) - s) / ENV.dt
-    f = DYNAMICS(s, a)
-    along_flow = lambda s, a, f: jax.jvp(lambda s: ENV.dynamics(s, a), (s,), (f,))[1]  # noqa: E731
-    f_dot = jax.jit(jax.vmap(along_flow))(s, a, f)
-    n = C.N_SUBSTEPS
-    c = jnp.repeat(jnp.array([(n + 1) / (2 * n), (n - 1) / (2 * n)]), 2)
-    deviation = jnp.linalg.norm(quotient - f)
-    remainder = jnp.linalg.norm(quotient - (f + ENV.dt * c * f_dot))
-    assert float(deviation) > 0.1  # a real discretisation error, not a copy of f
-    assert float(remainder) < 0.1 * float(deviation), (remainder, deviation)
+    deviation, remainder = euler_step_error(ENV, s, a, C.N_SUBSTEPS)
+    assert deviation > 0.1  # a real discretisation error, not a copy of f
+    assert remainder < 0.1 * deviation, (remainder, deviation)
 
 
 def test_no_lapack_in_batched_step_dynamics_or_their_derivatives():
-    state = jax.eval_shape(jax.vmap(ENV.reset), jax.random.split(jax.random.PRNGKey(0), 8))
-    s, a = _states(4, 8)  # lowered only, never compiled
-    programs = [
-        jax.jit(jax.vmap(ENV.step)).lower(state, a),
-        jax.jit(jax.vmap(ENV.dynamics)).lower(s, a),
-        jax.jit(jax.vmap(jax.jacrev(ENV.dynamics, argnums=(0, 1)))).lower(s, a),
-    ]
-    for lowered in programs:
-        assert not re.search("lapack", lowered.as_text(), re.IGNORECASE)
+    assert lapack_calls(ENV, *_states(4, 8)) == 0
 
 
 def test_constraint_and_cost_at_known_states():

@@ -1,14 +1,13 @@
 """The point-mass task: MJX dynamics against MuJoCo's own, constraint, cost, backup, batching,
 training."""
 
-import re
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from conftest import mujoco_data
+from conftest import euler_step_error, lapack_calls, mujoco_data, mujoco_step
 
 from envs import point_mass as P
 from envs.goal_reaching import GOAL_BONUS
@@ -51,29 +50,17 @@ def test_integrate_is_mujocos_own_step():
     s, a = _states(1)
     s1 = np.asarray(INTEGRATE(s, a))
     for i in range(8):
-        model, data = _mujoco_data(np.asarray(s[i], np.float64), np.asarray(a[i], np.float64))
-        for _ in range(P.N_SUBSTEPS):
-            mujoco.mj_step(model, data)
-        ref = np.concatenate([data.qpos, data.qvel])
+        ref = mujoco_step(ENV.system.mj_model, s[i], a[i], P.N_SUBSTEPS)
         np.testing.assert_allclose(s1[i], ref, rtol=1e-5, atol=1e-5)
 
 
 def test_step_difference_quotient_matches_dynamics_to_first_order():
-    """(integrate(s, a) - s) / dt = f + dt c * df/dt + O(dt^2), df/dt = J_f f along the flow (a jvp
-    through MJX), c = (n + 1) / 2n on positions and (n - 1) / 2n on velocities for n semi-implicit
-    Euler substeps: that first-order term accounts for the step's whole deviation from f but a
-    second-order remainder."""
+    """The step deviates from f by semi-implicit Euler's first-order term and a remainder
+    (conftest.euler_step_error)."""
     s, a = _states(2)
-    quotient = (INTEGRATE(s, a) - s) / ENV.dt
-    f = DYNAMICS(s, a)
-    along_flow = lambda s, a, f: jax.jvp(lambda s: ENV.dynamics(s, a), (s,), (f,))[1]  # noqa: E731
-    f_dot = jax.jit(jax.vmap(along_flow))(s, a, f)
-    n = P.N_SUBSTEPS
-    c = jnp.repeat(jnp.array([(n + 1) / (2 * n), (n - 1) / (2 * n)]), 2)
-    deviation = jnp.linalg.norm(quotient - f)
-    remainder = jnp.linalg.norm(quotient - (f + ENV.dt * c * f_dot))
-    assert float(deviation) > 0.1  # a real discretisation error, not a copy of f
-    assert float(remainder) < 0.03 * float(deviation), (remainder, deviation)
+    deviation, remainder = euler_step_error(ENV, s, a, P.N_SUBSTEPS)
+    assert deviation > 0.1  # a real discretisation error, not a copy of f
+    assert remainder < 0.03 * deviation, (remainder, deviation)
 
 
 def test_barrier_condition_through_mjx_matches_finite_difference_of_mujoco_step():
@@ -114,15 +101,7 @@ def test_barrier_condition_through_mjx_matches_finite_difference_of_mujoco_step(
 
 
 def test_no_lapack_in_batched_step_dynamics_or_their_derivatives():
-    state = jax.eval_shape(jax.vmap(ENV.reset), jax.random.split(jax.random.PRNGKey(0), 8))
-    s, a = _states(4, 8)  # lowered only, never compiled
-    programs = [
-        jax.jit(jax.vmap(ENV.step)).lower(state, a),
-        jax.jit(jax.vmap(ENV.dynamics)).lower(s, a),
-        jax.jit(jax.vmap(jax.jacrev(ENV.dynamics, argnums=(0, 1)))).lower(s, a),
-    ]
-    for lowered in programs:
-        assert not re.search("lapack", lowered.as_text(), re.IGNORECASE)
+    assert lapack_calls(ENV, *_states(4, 8)) == 0
 
 
 def test_constraint_at_known_points():
