@@ -3,7 +3,8 @@
     python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
         our PPO against Brax's own PPO trainer, same env and settings, side by side;
     python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--repeats=3]
-        training iterations of several of our algorithms, side by side;
+        whole training schedules (every iteration, no evaluations) of several of our
+        algorithms, side by side;
     python -m experiments.bench scale [--env=unicycle] [--num-envs=1024,4096,16384,65536]
         per env count: training env-steps/s of ppo, nblc and Brax's PPO at equal settings, the
         rollout ceiling (env step + policy forward), the rollout with the filter, compile time
@@ -302,33 +303,42 @@ def bench_brax(args) -> dict:
 
 
 def bench_algos(args) -> dict:
+    """Each sample is one whole training schedule: all `num_iterations` iterations (no
+    evaluations) from the same initial state, so that every phase of training is weighed as in
+    a real run (the soft Lyapunov term, for one, enters the filter only after its warm-up).
+    `--iters=N` times N iterations from the start instead. init (parameters, the certificate
+    buffers and the barrier's pretraining) is timed once and reported apart.
+    """
     env = envs.make(args.env)
     base = {**envs.default_overrides(args.env), "num_envs": args.num_envs}
     algos = args.algos.split(",")
     compiled = {}
-    for algo in algos:  # compile everything first; then time iterations in alternation
+    for algo in algos:  # compile everything first; then time samples in alternation
         cfg = Config.from_dict({**base, "algo": algo})
         tr = make_trainer(cfg, env)
-        key = jax.random.PRNGKey(0)
+        iters = args.iters or cfg.num_iterations
         t0 = time.perf_counter()
-        ts = jax.jit(tr.init)(key)
-        step = jax.jit(lambda t, tr=tr: jax.lax.fori_loop(0, args.iters, lambda _, x: tr.iteration(x), t))
-        step = step.lower(ts).compile()
-        ts = step(ts)  # warm up, and leave the first iterations' transients out of the timing
-        jax.block_until_ready(ts)
-        compiled[algo] = (step, ts, cfg, time.perf_counter() - t0)
+        init = jax.jit(tr.init).lower(jax.random.PRNGKey(0)).compile()
+        compile_s = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        ts0 = jax.block_until_ready(init(jax.random.PRNGKey(0)))
+        init_s = time.perf_counter() - t1
+        t0 = time.perf_counter()
+        run = jax.jit(lambda t, tr=tr, n=iters: jax.lax.fori_loop(0, n, lambda _, x: tr.iteration(x), t))
+        run = run.lower(ts0).compile()
+        compiled[algo] = (run, ts0, iters * cfg.batch_size, compile_s + time.perf_counter() - t0, init_s)
     rows = {a: [] for a in algos}
-    for r in range(args.repeats):
+    for _ in range(args.repeats):
         for algo in algos:
-            step, ts, cfg, _ = compiled[algo]
+            run, ts0, steps, _, _ = compiled[algo]
             t1 = time.perf_counter()
-            ts = step(ts)
-            jax.block_until_ready(ts)
+            jax.block_until_ready(run(ts0))
             dt = time.perf_counter() - t1
-            compiled[algo] = (step, ts, cfg, compiled[algo][3])
-            rows[algo].append({"steps_per_s": args.iters * cfg.batch_size / dt, "train_s": dt})
-    return {"suite": "algos", "env": args.env, "num_envs": args.num_envs, "iters_per_sample": args.iters,
-            "compile_s": {a: compiled[a][3] for a in algos}, "runs": rows}
+            rows[algo].append({"steps_per_s": steps / dt, "train_s": dt})
+    return {"suite": "algos", "env": args.env, "num_envs": args.num_envs,
+            "env_steps_per_sample": {a: compiled[a][2] for a in algos},
+            "compile_s": {a: compiled[a][3] for a in algos},
+            "init_s": {a: compiled[a][4] for a in algos}, "runs": rows}
 
 
 def summarise(result: dict) -> None:
@@ -354,13 +364,16 @@ def main(argv=None) -> int:
     p.add_argument("--num-evals", type=int, default=5)
     p.add_argument("--eval-envs", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=256)
-    p.add_argument("--iters", type=int, default=10, help="iterations per timed sample")
+    p.add_argument("--iters", type=int, default=None,
+                   help="iterations per timed sample (algos: default the whole schedule; others: 10)")
     p.add_argument("--num-envs-list", default="1024,4096,16384,65536", help="scale/seeds: env counts")
     p.add_argument("--seeds-list", default="1,8,32", help="seeds: seed counts")
     p.add_argument("--contenders", default="ceiling,rollout_filter,ppo,nblc,brax_ppo", help="scale: what to run")
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
+    if args.iters is None and args.suite != "algos":
+        args.iters = 10
     suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds,
               "devices": bench_devices}
     result = suites[args.suite](args)

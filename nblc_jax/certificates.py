@@ -191,8 +191,11 @@ def make_certificates(env, config) -> Certificates:
 
         def V(s):
             s_bar = s + goal_mask * (s_goal - s)
-            z = phi_net.apply(params, jnp.concatenate([features(s), f_goal]))
-            z_bar = phi_net.apply(params, jnp.concatenate([features(s_bar), f_goal]))
+            # One call on both rows: half the (small) matrix products of two calls.
+            z, z_bar = phi_net.apply(
+                params, jnp.stack([jnp.concatenate([features(s), f_goal]),
+                                   jnp.concatenate([features(s_bar), f_goal])])
+            )
             return jnp.sum((z - z_bar) ** 2) + lyap_eps * jnp.sum((goal_mask * (s - s_goal)) ** 2)
 
         return V
@@ -232,8 +235,7 @@ def make_certificates(env, config) -> Certificates:
         """L_CBF on labelled states (B, n), g (B,) and, optionally, executed pairs (s_t, a_t)."""
         h = barrier(params)
         unsafe, safe = split_labels(g)
-        h_s = jax.vmap(h)(states)
-        rate = jax.vmap(lambda s: best_barrier_rate(h, f, s, a_low, a_high, step, step_dt))(states)
+        h_s, rate = jax.vmap(lambda s: best_barrier_rate(h, f, s, a_low, a_high, step, step_dt, with_value=True))(states)
         l_unsafe = _masked_mean(jnp.abs(h_s - (g - buffer - eps_b)), unsafe)
         l_safe = _masked_mean(jax.nn.relu(eps_b - h_s), safe)
         l_dot = jnp.mean(jax.nn.relu(eps_d - (rate + alpha * jnp.maximum(h_s, 0.0))))

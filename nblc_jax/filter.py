@@ -28,6 +28,12 @@ _BISECTIONS = 10
 
 
 # ---------------------------------------------------------------------------- building blocks
+def _dot(x: Array, y: Array) -> Array:
+    """x . y over the last axis. Written as a sum of products rather than `@`: vmapped over envs,
+    XLA:CPU runs a tiny dot_general as its own small matrix product, while this fuses."""
+    return jnp.sum(x * y, axis=-1)
+
+
 def lie_derivative(fn: Callable[[Array], Array], dynamics, s: Array, a: Array) -> tuple[Array, Array]:
     """(fn(s), grad fn(s) . f(s, a)), by one forward-mode jvp through fn."""
     return jax.jvp(fn, (s,), (dynamics(s, a),))
@@ -47,7 +53,7 @@ def condition_in_action(
     """
     if dynamics is not None:
         value, grad = jax.value_and_grad(fn)(s)
-        return value, lambda a: grad @ dynamics(s, a) + gain * value
+        return value, lambda a: _dot(grad, dynamics(s, a)) + gain * value
     if step is None or dt is None:
         raise ValueError("give either dynamics, or step and dt for the discrete-time condition")
     value = fn(s)
@@ -60,7 +66,7 @@ def linearize_condition(cond: Callable[[Array], Array], a0: Array) -> tuple[Arra
     Returns (value at a = 0 of the affine model, grad), so that cond(a) ~ value + grad . a.
     """
     value, grad = jax.value_and_grad(cond)(a0)
-    return value - grad @ a0, grad
+    return value - _dot(grad, a0), grad
 
 
 def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array) -> tuple[Array, Array, Array]:
@@ -87,9 +93,9 @@ def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array)
     kinks = jnp.concatenate([(low - x) / safe_g, (high - x) / safe_g])
     kinks = jnp.where(jnp.concatenate([g, g]) == 0.0, 0.0, kinks)
     lams = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.maximum(kinks, 0.0)])
-    phi = jnp.clip(x[None, :] + lams[:, None] * g[None, :], low, high) @ g  # non-decreasing in lam
+    phi = _dot(jnp.clip(x[None, :] + lams[:, None] * g[None, :], low, high), g)  # non-decreasing in lam
     best = jnp.where(g > 0, high, jnp.where(g < 0, low, jnp.clip(x, low, high)))
-    feasible = best @ g >= b
+    feasible = _dot(best, g) >= b
     # phi is monotone, so the kinks bracketing the crossing are the smallest one where the
     # halfspace holds and the largest one where it does not; phi is linear between them.
     above = phi >= b
@@ -138,10 +144,10 @@ def project_soft(
 
     def residual(mu):  # strictly increasing in mu
         a, _ = project_c(x - mu * q)
-        return mu - penalty * jnp.maximum(0.0, q @ a + r)
+        return mu - penalty * jnp.maximum(0.0, _dot(q, a) + r)
 
     a0, feasible = project_c(x)
-    hi = penalty * jnp.maximum(0.0, q @ a0 + r)
+    hi = penalty * jnp.maximum(0.0, _dot(q, a0) + r)
 
     def bisect(_, bracket):
         lo_, hi_ = bracket
@@ -157,7 +163,7 @@ def project_soft(
     mu = jnp.clip(mu, lo, hi)
     a, _ = project_c(x - mu * q)
     a = jnp.where(feasible, a, a0)
-    return a, jnp.maximum(0.0, q @ a + r), feasible
+    return a, jnp.maximum(0.0, _dot(q, a) + r), feasible
 
 
 # ---------------------------------------------------------------------------- public filters
@@ -321,14 +327,17 @@ def best_barrier_rate(
     a_high: Array,
     step: Callable[[Array, Array], Array] | None = None,
     dt: float | None = None,
-) -> Array:
+    with_value: bool = False,
+) -> Array | tuple[Array, Array]:
     """max_{a in box} of the rate of h (see `condition_in_action`), linearised at a = 0.
 
     Exact for control-affine continuous-time dynamics; first order for the discrete-time rate.
+    with_value=True returns (h(s), that maximum), sharing the evaluation of h.
     """
-    _, rate = condition_in_action(h, dynamics, s, 0.0, step, dt)
+    value, rate = condition_in_action(h, dynamics, s, 0.0, step, dt)
     hdot0, ga = jax.value_and_grad(rate)(jnp.zeros_like(a_low))
-    return hdot0 + jnp.sum(jnp.maximum(ga * a_high, ga * a_low))
+    best = hdot0 + jnp.sum(jnp.maximum(ga * a_high, ga * a_low))
+    return (value, best) if with_value else best
 
 
 def _unit_halfspace(r: Array, q: Array) -> tuple[Array, Array]:

@@ -38,6 +38,7 @@ def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
     return psi
 
 
+INFO_KEYS = ("intervened", "feasible", "correction", "barrier_margin", "barrier_value", "lyapunov_slack")
 DISCRETE_ITERS = 3  # linearise-and-project rounds for the (nonlinear) discrete-time condition
 
 
@@ -61,11 +62,23 @@ def make_action_filter(config, env, certs, spec=None):
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
-        V = None
-        if spec.lyapunov is not None:
-            V = certs.lyapunov(params["lyapunov"], s_goal)
-        penalty = config.lyap_slack_penalty * lyap_on
+        if spec.lyapunov != "soft":
+            return filtered(params, s, a_nom, s_goal, spec.lyapunov is not None)
+        # While its penalty is 0 the soft term cannot move the action, so V is not evaluated at
+        # all. lyap_on is shared by the vmapped envs, so this is a real branch; vmapped over
+        # seeds it becomes a select and both sides run.
+        return jax.lax.cond(
+            lyap_on > 0,
+            lambda: filtered(params, s, a_nom, s_goal, True),
+            lambda: filtered(params, s, a_nom, s_goal, False),
+        )
+
+    def filtered(params, s, a_nom, s_goal, with_lyapunov):
+        V = certs.lyapunov(params["lyapunov"], s_goal) if with_lyapunov else None
+        penalty = config.lyap_slack_penalty
         if spec.barrier is None:
+            if V is None:
+                return passthrough(a_nom)
             penalty = None if spec.lyapunov == "hard" else penalty
             return clf_project(
                 V, motion["dynamics"], s, a_nom, c=config.lyap_c, s_goal=s_goal, a_low=low,
@@ -80,5 +93,9 @@ def make_action_filter(config, env, certs, spec=None):
             iters=motion["iters"], margin=config.cbf_margin, step=motion["step"], dt=motion["dt"],
             backup=getattr(env, "backup_action", None),
         )
+
+    def passthrough(a_nom):
+        info = {k: jnp.zeros(()) for k in INFO_KEYS} | {"feasible": jnp.ones(())}
+        return jnp.clip(a_nom, low, high), info
 
     return action_filter

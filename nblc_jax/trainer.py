@@ -451,12 +451,18 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             lagrange_value = lagrange.value
         flat = shard(jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), data), T * E)
 
+        # One shuffle of the batch per epoch, drawn up front.
+        epoch_keys = jax.random.split(k_sgd, config.num_epochs)
+        k_perm, k_mb = jnp.moveaxis(jax.vmap(jax.random.split)(epoch_keys), 1, 0)
+        perms = jax.vmap(lambda k: jax.random.permutation(k, T * E))(k_perm)
+
         bufs = ts.cert_buffers
         if bufs is not None:
-            k_pick, k_rep = jax.random.split(k_rep)
-            n_new = min(T * E, config.replay_size // 16)
-            pick = jax.random.choice(k_pick, T * E, (n_new,), replace=False)
-            bufs = certs.update_buffers(bufs, k_rep, flat["s"][pick])
+            # The first epoch's shuffle also picks the visited states that join the barrier's
+            # buffer: a uniform draw without replacement, at no cost of its own (a shuffle of
+            # the batch is a sort, which on CPU costs as much as several minibatch steps).
+            n_new = min(T * E, config.replay_size // 32)
+            bufs = certs.update_buffers(bufs, k_rep, flat["s"][perms[0, :n_new]])
 
         def sgd_step(with_certs, carry, xs):
             params, opt_state = carry
@@ -474,9 +480,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         mb_size = T * E // config.num_minibatches  # explicit: a (T E, 0) leaf takes no -1
 
-        def epoch(with_certs, carry, k):
-            k_perm, k_mb = jax.random.split(k)
-            perm = jax.random.permutation(k_perm, T * E)
+        def epoch(with_certs, carry, xs):
+            perm, k_mb = xs
             mbs = jax.tree.map(
                 lambda x: x[perm].reshape((config.num_minibatches, mb_size) + x.shape[1:]), flat
             )
@@ -486,12 +491,13 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         # Certificates step with PPO in the first `cert_epochs` epochs (Eq. 7's joint loss),
         # then PPO alone: the certificate losses are the expensive part of an update.
         n_cert = min(config.cert_epochs, config.num_epochs) if uses_certs else 0
-        epoch_keys = jax.random.split(k_sgd, config.num_epochs)
         carry, metrics = (ts.params, ts.opt_state), {}
         if n_cert:
-            carry, metrics = jax.lax.scan(functools.partial(epoch, True), carry, epoch_keys[:n_cert])
+            xs = (perms[:n_cert], k_mb[:n_cert])
+            carry, metrics = jax.lax.scan(functools.partial(epoch, True), carry, xs)
         if config.num_epochs > n_cert:
-            carry, ppo_metrics = jax.lax.scan(functools.partial(epoch, False), carry, epoch_keys[n_cert:])
+            xs = (perms[n_cert:], k_mb[n_cert:])
+            carry, ppo_metrics = jax.lax.scan(functools.partial(epoch, False), carry, xs)
             metrics = {**ppo_metrics, **{k: v for k, v in metrics.items() if k not in ppo_metrics}}
         params, opt_state = carry
         metrics = jax.tree.map(jnp.mean, metrics)
