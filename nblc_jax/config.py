@@ -74,7 +74,8 @@ class Config:
     cert_lr: float = 1e-3
     lambda_b: float = 1.0
     lambda_l: float = 1.0
-    cert_batch: int = 256  # sampled states per gradient step
+    cert_batch: int = 256  # sampled labelled states per gradient step
+    cert_transitions: int = 128  # executed transitions per gradient step (Eq. 5, Eq. 6)
     cert_epochs: int = 1  # PPO epochs whose minibatch steps also step the certificates
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
     replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
@@ -122,6 +123,7 @@ class Config:
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters", "cert_batch",
+            "cert_transitions",
             "replay_size", "label_horizon", "cert_epochs",
         ):
             if getattr(self, name) < 1:

@@ -308,7 +308,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     def joint_loss(params, stats, mb, cert_batch, lagrange_value):
         """Paper Eq. 7: L_PPO + lambda_b L_CBF + lambda_l L_Lyap, on disjoint parameters."""
         total, metrics = ppo_loss(params, stats, mb, lagrange_value)
-        k = min(config.cert_batch, config.minibatch_size)
+        k = min(config.cert_transitions, config.minibatch_size)  # minibatches are shuffled
         if spec.learns_barrier:
             l_b, mb_metrics = certs.barrier_loss(
                 params["barrier"], *cert_batch, mb["s"][:k], mb["a_exec"][:k]
