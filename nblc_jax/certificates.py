@@ -50,6 +50,7 @@ from typing import Any, Callable, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from nblc_jax.filter import best_barrier_rate, condition_in_action
@@ -79,12 +80,16 @@ class BarrierNet(nn.Module):
 
 
 class LyapunovPhi(nn.Module):
+    """features (d,) -> a matrix A (k, n): the state-dependent metric of V."""
+
     hidden: tuple[int, ...]
+    shape: tuple[int, int]
     activation: str = "tanh"
 
     @nn.compact
     def __call__(self, features: Array) -> Array:
-        return MLP(self.hidden, self.hidden[-1], self.activation)(features)
+        k, n = self.shape
+        return MLP(self.hidden, k * n, self.activation)(features).reshape(features.shape[:-1] + (k, n))
 
 
 # ---------------------------------------------------------------------------- state buffers
@@ -166,7 +171,9 @@ def make_certificates(env, config) -> Certificates:
     goal_mask = env.goal_mask if hasattr(env, "goal_mask") else jnp.ones(n)
     backup = getattr(env, "backup_action", None)
     barrier_net = BarrierNet(config.cert_hidden, "tanh")
-    phi_net = LyapunovPhi(config.cert_hidden, "tanh")
+    goal_idx = np.flatnonzero(np.asarray(goal_mask))  # the d coordinates that define the goal
+    d_goal = max(1, goal_idx.size)
+    phi_net = LyapunovPhi(config.cert_hidden, (max(1, config.cert_hidden[-1] // d_goal), d_goal), "tanh")
     alpha, eps_b, eps_d = config.cbf_alpha, config.barrier_eps, config.barrier_dot_eps
     buffer, safe_margin = config.barrier_buffer, config.barrier_safe_margin
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
@@ -190,13 +197,10 @@ def make_certificates(env, config) -> Certificates:
         f_goal = features(s_goal)
 
         def V(s):
-            s_bar = s + goal_mask * (s_goal - s)
-            # One call on both rows: half the (small) matrix products of two calls.
-            z, z_bar = phi_net.apply(
-                params, jnp.stack([jnp.concatenate([features(s), f_goal]),
-                                   jnp.concatenate([features(s_bar), f_goal])])
-            )
-            return jnp.sum((z - z_bar) ** 2) + lyap_eps * jnp.sum((goal_mask * (s - s_goal)) ** 2)
+            e = (s - s_goal)[goal_idx]
+            A = phi_net.apply(params, jnp.concatenate([features(s), f_goal]))
+            # |A e|^2 as a sum of products: vmapped, a (k, d) @ (d,) is a tiny GEMM per env.
+            return jnp.sum(jnp.sum(A * e, axis=-1) ** 2) + lyap_eps * jnp.sum(e**2)
 
         return V
 

@@ -75,7 +75,7 @@ class Config:
     lambda_b: float = 1.0
     lambda_l: float = 1.0
     cert_batch: int = 256  # sampled labelled states per gradient step
-    cert_transitions: int = 128  # executed transitions per gradient step (Eq. 5, Eq. 6)
+    cert_transitions: int = 256  # executed transitions per gradient step (Eq. 5, Eq. 6)
     cert_epochs: int = 1  # PPO epochs whose minibatch steps also step the certificates
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
     replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
