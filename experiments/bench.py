@@ -2,7 +2,7 @@
 
     python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
         our PPO against Brax's own PPO trainer, same env and settings, side by side;
-    python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--repeats=3]
+    python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--seeds=1] [--repeats=3]
         whole training schedules (every iteration, no evaluations) of several of our
         algorithms, side by side;
     python -m experiments.bench scale [--env=unicycle] [--num-envs=1024,4096,16384,65536]
@@ -223,6 +223,10 @@ def brax_scale(env, num_envs: int, length: int, iters: int) -> dict:
 def bench_seeds(args) -> dict:
     env = envs.make(args.env)
     E = int(args.num_envs_list.split(",")[0])
+    # First, while the process's peak memory is still this program's own.
+    memory = memory_growth(env, scale_config(args.env, "nblc", E, args.iters))
+    print(f"peak device memory after 1 chunk {memory['after_1']}, after {memory['chunks']} chunks "
+          f"{memory['after_n']} (in use after them: {memory['live_after_1']}, {memory['live_after_n']})")
     rows = []
     for S in [int(x) for x in args.seeds_list.split(",")]:
         for algo in args.algos.split(","):
@@ -232,8 +236,6 @@ def bench_seeds(args) -> dict:
                          "ratio": vm["steps_per_s"] / one["steps_per_s"]})
             print(f"{algo:<6} {S:>3} seeds x {E} envs: {vm['steps_per_s']:>14,.0f}   1 seed x {S * E} envs: "
                   f"{one['steps_per_s']:>14,.0f}   ratio {rows[-1]['ratio']:.2f}", flush=True)
-    memory = memory_growth(env, scale_config(args.env, "nblc", E, args.iters))
-    print(f"peak device memory after 1 chunk {memory['after_1']}, after {memory['chunks']} chunks {memory['after_n']}")
     return {"suite": "seeds", "env": args.env, "rows": rows, "memory": memory}
 
 
@@ -268,18 +270,21 @@ def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
     chunk = jax.jit(tr.run_chunk).lower(ts).compile()
 
-    def peak():
-        stats = jax.devices()[0].memory_stats() or {}
-        return int(stats.get("peak_bytes_in_use", -1))
+    def stats():
+        s = jax.devices()[0].memory_stats() or {}
+        return int(s.get("peak_bytes_in_use", -1)), int(s.get("bytes_in_use", -1))
 
     ts, _ = chunk(ts)
     jax.block_until_ready(ts)
-    after_1 = peak()
+    peak_1, live_1 = stats()
     for _ in range(chunks - 1):
         ts, m = chunk(ts)
         jax.device_get(m)  # what the runner does: metrics leave the device after each chunk
     jax.block_until_ready(ts)
-    return {"after_1": after_1, "after_n": peak(), "chunks": chunks}
+    peak_n, live_n = stats()
+    # The peak is the process's: run this before anything larger, or it only shows that peak.
+    return {"after_1": peak_1, "after_n": peak_n, "live_after_1": live_1, "live_after_n": live_n,
+            "chunks": chunks}
 
 
 def machine() -> dict:
@@ -317,16 +322,24 @@ def bench_algos(args) -> dict:
         cfg = Config.from_dict({**base, "algo": algo})
         tr = make_trainer(cfg, env)
         iters = args.iters or cfg.num_iterations
+        keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
+        # One seed runs unvmapped (make_train's program); several vmapped, as the runner does.
+        vmap = (lambda f: f) if args.seeds == 1 else (lambda f: sharding.seed_vmap(f, None))
+        keys = keys[0] if args.seeds == 1 else keys
         t0 = time.perf_counter()
-        init = jax.jit(tr.init).lower(jax.random.PRNGKey(0)).compile()
+        init = jax.jit(vmap(tr.init)).lower(keys).compile()
         compile_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        ts0 = jax.block_until_ready(init(jax.random.PRNGKey(0)))
+        ts0 = jax.block_until_ready(init(keys))
         init_s = time.perf_counter() - t1
         t0 = time.perf_counter()
-        run = jax.jit(lambda t, tr=tr, n=iters: jax.lax.fori_loop(0, n, lambda _, x: tr.iteration(x), t))
-        run = run.lower(ts0).compile()
-        compiled[algo] = (run, ts0, iters * cfg.batch_size, compile_s + time.perf_counter() - t0, init_s)
+
+        def schedule(t, tr=tr, n=iters):
+            return jax.lax.fori_loop(0, n, lambda _, x: tr.iteration(x), t)
+
+        run = jax.jit(vmap(schedule)).lower(ts0).compile()
+        steps = args.seeds * iters * cfg.batch_size
+        compiled[algo] = (run, ts0, steps, compile_s + time.perf_counter() - t0, init_s)
     rows = {a: [] for a in algos}
     for _ in range(args.repeats):
         for algo in algos:
@@ -335,7 +348,7 @@ def bench_algos(args) -> dict:
             jax.block_until_ready(run(ts0))
             dt = time.perf_counter() - t1
             rows[algo].append({"steps_per_s": steps / dt, "train_s": dt})
-    return {"suite": "algos", "env": args.env, "num_envs": args.num_envs,
+    return {"suite": "algos", "env": args.env, "num_envs": args.num_envs, "seeds": args.seeds,
             "env_steps_per_sample": {a: compiled[a][2] for a in algos},
             "compile_s": {a: compiled[a][3] for a in algos},
             "init_s": {a: compiled[a][4] for a in algos}, "runs": rows}
@@ -364,6 +377,7 @@ def main(argv=None) -> int:
     p.add_argument("--num-evals", type=int, default=5)
     p.add_argument("--eval-envs", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=256)
+    p.add_argument("--seeds", type=int, default=1, help="algos: seeds vmapped in each sample")
     p.add_argument("--iters", type=int, default=None,
                    help="iterations per timed sample (algos: default the whole schedule; others: 10)")
     p.add_argument("--num-envs-list", default="1024,4096,16384,65536", help="scale/seeds: env counts")
@@ -372,6 +386,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
     args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
+    if args.seeds < 1 or (args.iters is not None and args.iters < 1):
+        p.error("--seeds and --iters must be >= 1")
     if args.iters is None and args.suite != "algos":
         args.iters = 10
     suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds,

@@ -5,10 +5,11 @@ Both see the env's state vector s (n,) through smooth features: `barrier_feature
 for V; both default to s itself.
 
 Barrier:   h(s) = MLP_theta(F_b(s)), or -tau logsumexp_k(-MLP_theta(F_b(s)_k) / tau);  safe set h > 0.
-Lyapunov:  V(s) = |phi_psi(F(s), F(s_g)) - phi_psi(F(sbar), F(s_g))|^2 + eps |m * (s - s_g)|^2,
-           sbar = s + m * (s_g - s)  (s moved onto the goal set),
-so V >= 0, V = 0 exactly on the goal set {m * (s - s_g) = 0} and V > 0 off it, for any psi
-(positive definite by construction). m is the env's goal mask.
+Lyapunov:  V(s) = |A_psi(F(s), F(s_g)) e|^2 + eps |e|^2,   e = (s - s_g)[goal coordinates] (d,),
+           A_psi an MLP output reshaped to (k, d), k = cert_hidden[-1] // d,
+so V >= eps |e|^2 > 0 off the goal set {e = 0} and V = 0 exactly on it, for any psi (positive
+definite by construction, with a learned state-dependent metric A^T A). The goal coordinates
+are those where the env's goal mask m is 1.
 
 Labels. The clearance label of a state is computed with the env's own model:
 

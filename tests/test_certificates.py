@@ -98,3 +98,39 @@ def test_buffers_are_labelled_on_entry(certs):
     np.testing.assert_allclose(bufs.visited.clearance[:64], c.clearance(bufs.visited.states[:64]), atol=1e-6)
     states, g = c.sample_batch(jax.random.PRNGKey(3), bufs)
     assert states.shape[0] == g.shape[0] == 64  # tiny_config's cert_batch
+
+
+@pytest.mark.parametrize("algo", ["nblc", "nblc_no_barrier"])
+def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
+    """lyap_on = 0 must give the filter without V (the branch that skips evaluating V), and
+    lyap_on = 1 the filter with it, under jit with lyap_on traced (a real lax.cond)."""
+    from conftest import tiny_config
+    from nblc_jax.filter import cbf_project, clf_project
+    from nblc_jax.safety_layer import make_action_filter
+
+    env, c, params = certs
+    config = tiny_config(algo=algo)
+    filt = jax.jit(make_action_filter(config, env, c))
+    goal = jnp.array([2.5, 2.5, 0.0, 0.0])
+    V = c.lyapunov(params["lyapunov"], goal)
+    h = c.barrier(params["barrier"])
+    box = dict(a_low=-jnp.ones(2), a_high=jnp.ones(2))
+    rng = np.random.default_rng(0)
+    moved = 0
+    for _ in range(20):
+        s = jnp.asarray(rng.uniform([-3, -3, -np.pi, -2], [3, 3, np.pi, 2]), jnp.float32)
+        a = jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
+        a_off, _ = filt(params, s, a, goal, jnp.float32(0.0))
+        a_on, _ = filt(params, s, a, goal, jnp.float32(1.0))
+        lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
+        if algo == "nblc":
+            common = dict(alpha=config.cbf_alpha, backup=env.backup_action, **box)
+            want_off, _ = cbf_project(h, env.dynamics, s, a, **common)
+            want_on, _ = cbf_project(h, env.dynamics, s, a, V=V, **common, **lyap)
+        else:
+            want_off = a  # no barrier and no Lyapunov term yet: the proposal passes
+            want_on, _ = clf_project(V, env.dynamics, s, a, **box, **lyap)
+        np.testing.assert_allclose(np.asarray(a_off), np.asarray(want_off), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a_on), np.asarray(want_on), atol=1e-6)
+        moved += float(jnp.sum(jnp.abs(a_on - a_off))) > 1e-4
+    assert moved > 0  # the Lyapunov term does change some actions once it is on
