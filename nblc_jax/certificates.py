@@ -81,16 +81,16 @@ class BarrierNet(nn.Module):
 
 
 class LyapunovPhi(nn.Module):
-    """features (d,) -> a matrix A (k, n): the state-dependent metric of V."""
+    """features (..., f) -> A (..., k, d), the state-dependent metric of V (d goal coordinates)."""
 
     hidden: tuple[int, ...]
-    shape: tuple[int, int]
+    shape: tuple[int, int]  # (k, d)
     activation: str = "tanh"
 
     @nn.compact
     def __call__(self, features: Array) -> Array:
-        k, n = self.shape
-        return MLP(self.hidden, k * n, self.activation)(features).reshape(features.shape[:-1] + (k, n))
+        k, d = self.shape
+        return MLP(self.hidden, k * d, self.activation)(features).reshape(features.shape[:-1] + (k, d))
 
 
 # ---------------------------------------------------------------------------- state buffers
@@ -240,7 +240,9 @@ def make_certificates(env, config) -> Certificates:
         """L_CBF on labelled states (B, n), g (B,) and, optionally, executed pairs (s_t, a_t)."""
         h = barrier(params)
         unsafe, safe = split_labels(g)
-        h_s, rate = jax.vmap(lambda s: best_barrier_rate(h, f, s, a_low, a_high, step, step_dt, with_value=True))(states)
+        h_s, rate = jax.vmap(
+            lambda s: best_barrier_rate(h, f, s, a_low, a_high, step, step_dt, with_value=True)
+        )(states)
         l_unsafe = _masked_mean(jnp.abs(h_s - (g - buffer - eps_b)), unsafe)
         l_safe = _masked_mean(jax.nn.relu(eps_b - h_s), safe)
         l_dot = jnp.mean(jax.nn.relu(eps_d - (rate + alpha * jnp.maximum(h_s, 0.0))))

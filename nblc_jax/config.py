@@ -122,9 +122,8 @@ class Config:
         _choice("filter_mode", self.filter_mode, FILTER_MODES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
-            "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters", "cert_batch",
-            "cert_transitions",
-            "replay_size", "label_horizon", "cert_epochs",
+            "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",
+            "cert_batch", "cert_transitions", "replay_size", "label_horizon", "cert_epochs",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")
