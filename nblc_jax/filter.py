@@ -355,6 +355,14 @@ def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step=None, dt=None
     return lambda a: vdot(a) + c * err2
 
 
+INFO_KEYS = ("intervened", "feasible", "correction", "barrier_margin", "barrier_value", "lyapunov_slack")
+
+
+def unfiltered_info() -> dict[str, Array]:
+    """The info (keys INFO_KEYS) of a proposal passed on unchanged: no intervention, feasible."""
+    return {k: jnp.zeros(()) for k in INFO_KEYS} | {"feasible": jnp.ones(())}
+
+
 def _info(a, a_nom, feasible, margin) -> dict[str, Array]:
     correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
     return {

@@ -18,7 +18,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from nblc_jax.filter import cbf_project, clf_project, condition_in_action
+from nblc_jax.filter import cbf_project, clf_project, condition_in_action, unfiltered_info
 
 
 def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
@@ -38,7 +38,6 @@ def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
     return psi
 
 
-INFO_KEYS = ("intervened", "feasible", "correction", "barrier_margin", "barrier_value", "lyapunov_slack")
 DISCRETE_ITERS = 3  # linearise-and-project rounds for the (nonlinear) discrete-time condition
 
 
@@ -95,7 +94,6 @@ def make_action_filter(config, env, certs, spec=None):
         )
 
     def passthrough(a_nom):
-        info = {k: jnp.zeros(()) for k in INFO_KEYS} | {"feasible": jnp.ones(())}
-        return jnp.clip(a_nom, low, high), info
+        return jnp.clip(a_nom, low, high), unfiltered_info()
 
     return action_filter

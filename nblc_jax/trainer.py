@@ -36,13 +36,14 @@ from jax.sharding import Mesh
 from nblc_jax import losses
 from nblc_jax.certificates import CertBuffers, make_certificates
 from nblc_jax.config import Config
+from nblc_jax.filter import unfiltered_info
 from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
 from nblc_jax.safety_layer import make_action_filter
 from nblc_jax.sharding import env_constraint
 
 Array = jax.Array
-FILTER_KEYS = ("intervened", "feasible", "correction", "barrier_margin")
+FILTER_KEYS = ("intervened", "feasible", "correction", "barrier_margin")  # the info the trainer keeps
 EVAL_STREAM = 0x5EED
 CERT_KEYS = ("barrier", "lyapunov")
 
@@ -215,9 +216,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         a_nom = jnp.clip(a_raw, -1.0, 1.0)
         s, s_goal = _cert_state(env, state), _goal_state(env, state)
         if action_filter is None:
-            zeros = jnp.zeros(a_nom.shape[:1])
-            info = {k: zeros for k in FILTER_KEYS} | {"feasible": jnp.ones_like(zeros)}
-            return a_raw, logp, a_nom, a_nom, info, s, s_goal
+            info = jax.vmap(lambda _: unfiltered_info())(a_nom)
+            return a_raw, logp, a_nom, a_nom, {k: info[k] for k in FILTER_KEYS}, s, s_goal
         on = jnp.ones(()) if iteration is None else lyap_on(iteration)
         a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0, None))(params, s, a_nom, s_goal, on)
         return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal

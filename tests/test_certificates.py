@@ -115,6 +115,7 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     V = c.lyapunov(params["lyapunov"], goal)
     h = c.barrier(params["barrier"])
     box = dict(a_low=-jnp.ones(2), a_high=jnp.ones(2))
+    lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
     rng = np.random.default_rng(0)
     moved = 0
     for _ in range(20):
@@ -122,7 +123,6 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
         a = jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
         a_off, _ = filt(params, s, a, goal, jnp.float32(0.0))
         a_on, _ = filt(params, s, a, goal, jnp.float32(1.0))
-        lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
         if algo == "nblc":
             common = dict(alpha=config.cbf_alpha, backup=env.backup_action, **box)
             want_off, _ = cbf_project(h, env.dynamics, s, a, **common)
