@@ -24,6 +24,7 @@ Repeats alternate between the contenders so that drifts in machine load hit all 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import statistics
@@ -36,7 +37,7 @@ import numpy as np
 import envs
 from nblc_jax import sharding
 from nblc_jax.config import Config
-from nblc_jax.trainer import make_trainer
+from nblc_jax.trainer import SEED_AXES, make_trainer
 
 # The settings of NOTES' Brax reference run, in Brax's terms; the published inverted-pendulum
 # hyperparameters. Our trainer gets the same sizes: one iteration collects
@@ -87,7 +88,6 @@ def run_brax(env, s: dict, total_steps: int, episode_length: int, num_evals: int
     patch_jax_for_brax()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as brax_ppo
-    import functools
     import flax.linen as nn
 
     factory = functools.partial(
@@ -158,8 +158,8 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     if mesh is not None:
         keys = sharding.shard_seeds(keys, mesh)
-    ts = jax.jit(sharding.seed_vmap(tr.init, mesh))(keys)
-    chunk = sharding.seed_vmap(lambda t: tr.run_chunk(t)[0], mesh)
+    ts = jax.jit(sharding.seed_vmap(tr.init, mesh, out_axes=SEED_AXES))(keys)
+    chunk = sharding.seed_vmap(lambda t: tr.run_chunk(t)[0], mesh, in_axes=(SEED_AXES,), out_axes=SEED_AXES)
     times, stats = time_program(chunk, ts, repeats)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
     return {"steps_per_s": steps / statistics.median(times), "times": times, **stats}
@@ -324,10 +324,13 @@ def bench_algos(args) -> dict:
         iters = args.iters or cfg.num_iterations
         keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
         # One seed runs unvmapped (make_train's program); several vmapped, as the runner does.
-        vmap = (lambda f: f) if args.seeds == 1 else (lambda f: sharding.seed_vmap(f, None))
-        keys = keys[0] if args.seeds == 1 else keys
+        if args.seeds == 1:
+            keys, vmap, vmap_init = keys[0], (lambda f: f), (lambda f: f)
+        else:
+            vmap = functools.partial(sharding.seed_vmap, mesh=None, in_axes=(SEED_AXES,), out_axes=SEED_AXES)
+            vmap_init = functools.partial(sharding.seed_vmap, mesh=None, out_axes=SEED_AXES)
         t0 = time.perf_counter()
-        init = jax.jit(vmap(tr.init)).lower(keys).compile()
+        init = jax.jit(vmap_init(tr.init)).lower(keys).compile()
         compile_s = time.perf_counter() - t0
         t1 = time.perf_counter()
         ts0 = jax.block_until_ready(init(keys))

@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     from nblc_jax.certificates import make_certificates
     from nblc_jax.checkpoint import Checkpointer
     from nblc_jax.config import Config, ConfigError, load_json_object
-    from nblc_jax.trainer import has_goal_metric, make_trainer
+    from nblc_jax.trainer import SEED_AXES, has_goal_metric, make_trainer
 
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir")
@@ -111,15 +111,15 @@ def main(argv=None) -> int:
         return 2
     trainer = make_trainer(config, env)
     keys = jax.random.split(jax.random.PRNGKey(int(meta["seed"])), int(meta["seeds"]))
-    like = jax.eval_shape(jax.vmap(trainer.init), keys)
+    like = jax.eval_shape(jax.vmap(trainer.init, out_axes=SEED_AXES), keys)
     ts, extra = ckpt.restore(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like))
     ckpt.close()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, 0, None)), static_argnums=2)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2)
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
     summary = M.eval_summary(ev, has_goal_metric(env))
     print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]), **summary}, indent=2))
     if hasattr(env, "draw_layout") and hasattr(env, "planar_state"):
-        one = jax.tree.map(lambda x: x[args.seed], ts)
+        one = jax.tree.map(lambda x: x[args.seed], ts.replace(iteration=None)).replace(iteration=ts.iteration)
         traj = trajectories(trainer, env, one, jax.random.PRNGKey(7), 12, config.episode_length)
         certs = make_certificates(env, config) if ("barrier" in one.params or "lyapunov" in one.params) else None
         path = args.out or os.path.join(args.run_dir, "evaluation.png")

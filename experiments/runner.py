@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -24,7 +25,7 @@ from nblc_jax import metrics as M
 from nblc_jax import sharding
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
-from nblc_jax.trainer import EVAL_STREAM, effective_spec, has_goal_metric, make_trainer
+from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, has_goal_metric, make_trainer
 
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
@@ -83,18 +84,19 @@ class Run:
         from concurrent.futures import ThreadPoolExecutor
 
         tr = self.trainer
-        vmap = lambda f: sharding.seed_vmap(f, self.mesh)  # noqa: E731
-        abstract = jax.eval_shape(vmap(tr.init), keys)
+        vmap = functools.partial(sharding.seed_vmap, mesh=self.mesh)
+        init = vmap(tr.init, out_axes=SEED_AXES)
+        abstract = jax.eval_shape(init, keys)
         t0 = time.perf_counter()
         compiled = {}
         if self.mesh.size > 1:
-            compiled["init"] = jax.jit(vmap(tr.init)).lower(keys).compile()
+            compiled["init"] = jax.jit(init).lower(keys).compile()
             abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                     abstract, compiled["init"].output_shardings)
         jobs = {
-            "init": (vmap(tr.init), (keys,)),
-            "chunk": (vmap(tr.run_chunk), (abstract,)),
-            "evaluate": (vmap(tr.evaluate), (abstract, keys)),
+            "init": (init, (keys,)),
+            "chunk": (vmap(tr.run_chunk, in_axes=(SEED_AXES,), out_axes=(SEED_AXES, 0)), (abstract,)),
+            "evaluate": (vmap(tr.evaluate, in_axes=(SEED_AXES, 0)), (abstract, keys)),
         }
         jobs = {k: v for k, v in jobs.items() if k not in compiled}
         with ThreadPoolExecutor(len(jobs)) as pool:

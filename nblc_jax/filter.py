@@ -13,7 +13,8 @@ and the Lyapunov decrease condition for V with goal s_goal (coordinates selected
 
 Both are affine in a when f is control-affine; `linearize_condition` takes the value and the
 gradient in a by autodiff (one jax.jvp for the Lie derivative, jax.linearize in a), which is
-exact in that case and a first-order model otherwise.
+exact in that case and a first-order model otherwise. The projections onto the resulting
+halfspaces and the box are in `nblc_jax.projection`.
 """
 
 from __future__ import annotations
@@ -23,17 +24,12 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from nblc_jax.projection import dot, project_halfspace_box, project_soft
+
 Array = jax.Array
-_BISECTIONS = 10
 
 
 # ---------------------------------------------------------------------------- building blocks
-def _dot(x: Array, y: Array) -> Array:
-    """x . y over the last axis. Written as a sum of products rather than `@`: vmapped over envs,
-    XLA:CPU runs a tiny dot_general as its own small matrix product, while this fuses."""
-    return jnp.sum(x * y, axis=-1)
-
-
 def lie_derivative(fn: Callable[[Array], Array], dynamics, s: Array, a: Array) -> tuple[Array, Array]:
     """(fn(s), grad fn(s) . f(s, a)), by one forward-mode jvp through fn."""
     return jax.jvp(fn, (s,), (dynamics(s, a),))
@@ -53,7 +49,7 @@ def condition_in_action(
     """
     if dynamics is not None:
         value, grad = jax.value_and_grad(fn)(s)
-        return value, lambda a: _dot(grad, dynamics(s, a)) + gain * value
+        return value, lambda a: dot(grad, dynamics(s, a)) + gain * value
     if step is None or dt is None:
         raise ValueError("give either dynamics, or step and dt for the discrete-time condition")
     value = fn(s)
@@ -66,104 +62,7 @@ def linearize_condition(cond: Callable[[Array], Array], a0: Array) -> tuple[Arra
     Returns (value at a = 0 of the affine model, grad), so that cond(a) ~ value + grad . a.
     """
     value, grad = jax.value_and_grad(cond)(a0)
-    return value - _dot(grad, a0), grad
-
-
-def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array) -> tuple[Array, Array, Array]:
-    """Exact Euclidean projection onto {a : g . a >= b, low <= a <= high}.
-
-    Solves  min_a |a - x|^2  s.t.  g . a >= b,  low <= a <= high.  By the KKT conditions the
-    solution is a(lam) = clip(x + lam g, low, high) for the smallest lam >= 0 with
-    g . a(lam) >= b; g . a(lam) is non-decreasing and piecewise linear in lam with kinks where a
-    coordinate meets a bound, so evaluating it at the kinks and interpolating between the two
-    that bracket b gives lam exactly, in O(m) (no sort: monotonicity identifies the bracket).
-
-    Args:
-      x: (m,) point to project (may lie outside the box).
-      g, b: the halfspace g . a >= b, g of shape (m,), b scalar.
-      low, high: (m,) bounds, low <= high.
-
-    Returns:
-      (a, lam, feasible): the projection (m,); the multiplier lam >= 0; feasible is False when
-      no point of the box satisfies the halfspace, and a is then the box point maximising g . a
-      (coordinates with g_i = 0 take clip(x_i)).
-    """
-    # Kinks of lam -> clip(x + lam g): where each coordinate enters or leaves [low, high].
-    safe_g = jnp.where(g == 0.0, 1.0, g)
-    kinks = jnp.concatenate([(low - x) / safe_g, (high - x) / safe_g])
-    kinks = jnp.where(jnp.concatenate([g, g]) == 0.0, 0.0, kinks)
-    lams = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.maximum(kinks, 0.0)])
-    phi = _dot(jnp.clip(x[None, :] + lams[:, None] * g[None, :], low, high), g)  # non-decreasing in lam
-    best = jnp.where(g > 0, high, jnp.where(g < 0, low, jnp.clip(x, low, high)))
-    feasible = _dot(best, g) >= b
-    # phi is monotone, so the kinks bracketing the crossing are the smallest one where the
-    # halfspace holds and the largest one where it does not; phi is linear between them.
-    above = phi >= b
-    lam_hi = jnp.min(jnp.where(above, lams, jnp.inf))
-    lam_lo = jnp.max(jnp.where(above, -jnp.inf, lams))
-    phi_hi = jnp.min(jnp.where(above, phi, jnp.inf))
-    phi_lo = jnp.max(jnp.where(above, -jnp.inf, phi))
-    dphi = phi_hi - phi_lo
-    ok = jnp.isfinite(lam_hi) & jnp.isfinite(lam_lo) & (dphi > 0)
-    frac = jnp.where(ok, (b - phi_lo) / jnp.where(ok, dphi, 1.0), 0.0)
-    lam = jnp.where(ok, lam_lo + jnp.clip(frac, 0.0, 1.0) * (lam_hi - lam_lo), 0.0)
-    lam = jnp.where(phi[0] >= b, 0.0, lam)
-    a = jnp.where(feasible, jnp.clip(x + lam * g, low, high), best)
-    return a, jnp.where(feasible, lam, 0.0), feasible
-
-
-def project_soft(
-    x: Array,
-    q: Array,
-    r: Array,
-    penalty: float,
-    low: Array,
-    high: Array,
-    g: Array | None = None,
-    b: Array | None = None,
-) -> tuple[Array, Array, Array]:
-    """Projection with a hard halfspace and a soft (penalised) one, exactly.
-
-    Solves  min_a |a - x|^2 + p delta^2  s.t.  q . a + r <= delta,  g . a >= b,  low <= a <= high,
-    i.e. min_a |a - x|^2 + p max(0, q . a + r)^2 over C = box (and halfspace, when g is given).
-    Optimality is a = P_C(x - mu q) with mu = p max(0, q . a + r); q . P_C(x - mu q) is
-    non-increasing in mu, so the fixed point is unique and bracketed by
-    [0, p max(0, q . P_C(x) + r)]. Bisection narrows the bracket, and a final interpolation on it
-    is exact once the bracket lies on one linear piece.
-
-    Returns:
-      (a, delta, feasible): the minimiser, its slack max(0, q . a + r), and whether C is
-      non-empty (when it is empty, a maximises g . a over the box and the soft term is ignored).
-    """
-
-    def project_c(y):
-        if g is None:
-            return jnp.clip(y, low, high), jnp.array(True)
-        a, _, ok = project_halfspace_box(y, g, b, low, high)
-        return a, ok
-
-    def residual(mu):  # strictly increasing in mu
-        a, _ = project_c(x - mu * q)
-        return mu - penalty * jnp.maximum(0.0, _dot(q, a) + r)
-
-    a0, feasible = project_c(x)
-    hi = penalty * jnp.maximum(0.0, _dot(q, a0) + r)
-
-    def bisect(_, bracket):
-        lo_, hi_ = bracket
-        mid = 0.5 * (lo_ + hi_)
-        up = residual(mid) > 0
-        return jnp.where(up, lo_, mid), jnp.where(up, mid, hi_)
-
-    # Unrolled: the body is a handful of small ops, which XLA fuses across iterations on CPU.
-    lo, hi = jax.lax.fori_loop(0, _BISECTIONS, bisect, (jnp.zeros_like(hi), hi), unroll=True)
-    f_lo, f_hi = residual(lo), residual(hi)
-    denom = f_hi - f_lo
-    mu = jnp.where(denom > 0, lo - f_lo * (hi - lo) / jnp.where(denom > 0, denom, 1.0), hi)
-    mu = jnp.clip(mu, lo, hi)
-    a, _ = project_c(x - mu * q)
-    a = jnp.where(feasible, a, a0)
-    return a, jnp.maximum(0.0, _dot(q, a) + r), feasible
+    return value - dot(grad, a0), grad
 
 
 # ---------------------------------------------------------------------------- public filters

@@ -69,11 +69,15 @@ def env_constraint(mesh: Mesh | None):
     return constrain
 
 
-def seed_vmap(fn, mesh: Mesh | None):
-    """jax.vmap over seeds, the seed axis sharded over the mesh's "seed" axis when given."""
+def seed_vmap(fn, mesh: Mesh | None, in_axes: Any = 0, out_axes: Any = 0):
+    """jax.vmap over seeds, the seed axis sharded over the mesh's "seed" axis when given.
+
+    For a trainer's functions pass `trainer.SEED_AXES` for their TrainState arguments and
+    results (the iteration counter is shared by the seeds).
+    """
     if mesh is None:
-        return jax.vmap(fn)
-    return jax.vmap(fn, spmd_axis_name=SEED_AXIS)
+        return jax.vmap(fn, in_axes=in_axes, out_axes=out_axes)
+    return jax.vmap(fn, in_axes=in_axes, out_axes=out_axes, spmd_axis_name=SEED_AXIS)
 
 
 def shard_seeds(keys: jax.Array, mesh: Mesh) -> jax.Array:

@@ -95,6 +95,16 @@ class TrainState:
     loss_metrics: dict[str, Array]
 
 
+# How a TrainState is vmapped over seeds (`sharding.seed_vmap(..., in_axes=..., out_axes=...)`):
+# every leaf carries the seed axis except the iteration counter, which all seeds share. Kept
+# unbatched, the counter leaves `lax.cond` on it (the soft Lyapunov warm-up in the filter) a real
+# branch in the seed-vmapped program; batched, vmap would turn it into a select running both.
+SEED_AXES = TrainState(
+    params=0, opt_state=0, obs_stats=0, env=0, cert_buffers=0, lagrange=0, key=0,
+    iteration=None, totals=0, loss_metrics=0,
+)
+
+
 class Transition(NamedTuple):
     """One rollout step for all envs (leading shape (E,), stacked to (T, E) by the scan)."""
 
@@ -178,7 +188,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     """Builds the pure functions of a run of `config.algo` on `env`.
 
     With a device `mesh` (`nblc_jax.sharding.make_mesh`), every env-batch array is sharded
-    over its "env" axis (data parallelism); vmap seeds with `sharding.seed_vmap(fn, mesh)`.
+    over its "env" axis (data parallelism); vmap seeds with `sharding.seed_vmap(fn, mesh)`,
+    giving `SEED_AXES` for TrainState arguments and results.
     """
     spec = effective_spec(config, env)
     shard = env_constraint(mesh)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from envs.unicycle import Unicycle
+from nblc_jax import projection
 from nblc_jax.certificates import BarrierNet
 from nblc_jax.filter import (
     best_barrier_rate, cbf_project, clf_project, lie_derivative, project_halfspace_box, project_soft,
@@ -97,26 +98,48 @@ def test_halfspace_box_projection_matches_generic_solver(variant, seed):
 @HYP
 @given(st.integers(0, 10_000))
 def test_soft_projection_matches_generic_solver(variant, seed):
+    """m = 2 takes the closed form, m = 1 and 3 the bracketed search; degenerate g and q too."""
     rng = np.random.default_rng(seed)
-    m = 2
+    m = int(rng.choice([1, 2, 2, 3]))
     low, high = -np.ones(m), np.ones(m)
-    x = rng.uniform(-1, 1, m)
-    g, q = rng.normal(size=(2, m))
+    x = rng.uniform(-1.5, 1.5, m)
+    g = rng.normal(size=m) * (rng.random(m) > 0.2)
+    q = rng.normal(size=m) * (rng.random() > 0.1)
     b, r = rng.normal() * 0.5, rng.normal()
     p = float(rng.uniform(0.1, 5.0))
     if np.sum(np.abs(g)) < b + 0.05:
         b = np.sum(np.abs(g)) - 0.5  # keep the hard constraint feasible
-    f = VARIANTS[variant](project_soft)  # the penalty traced: one compilation for every example
+    f = VARIANTS[variant](project_soft)  # the penalty traced: one compilation per m
     a, delta, feasible = f(jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), jnp.float32(r),
                            penalty=jnp.float32(p), low=jnp.asarray(low, jnp.float32), high=jnp.asarray(high, jnp.float32),
                            g=jnp.asarray(g, jnp.float32), b=jnp.float32(b))
     a = np.asarray(a)
+    assert np.all(np.isfinite(a)) and np.all(a >= low - 1e-6) and np.all(a <= high + 1e-6)
     assert bool(feasible) and g @ a >= b - 1e-4
     assert float(delta) == pytest.approx(max(0.0, q @ a + r), abs=1e-4)
     ref = scipy_projection(x, g, b, low, high, q=q, r=r, p=p)
-    obj = lambda z: np.sum((z - x) ** 2) + p * max(0.0, q @ z + r) ** 2
+    obj = lambda z: np.sum((z - x) ** 2) + p * max(0.0, q @ z + r) ** 2  # noqa: E731
     assert obj(a) <= ref.fun + 1e-4
     np.testing.assert_allclose(a, ref.x, atol=3e-3)
+
+
+@HYP
+@given(st.integers(0, 10_000))
+def test_soft_projection_closed_form_equals_search(seed):
+    """The two solvers of `project_soft` agree at m = 2, with and without the hard halfspace,
+    and both report an empty feasible set the same way."""
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.uniform(-1.5, 1.5, 2), jnp.float32)
+    g = jnp.asarray(rng.normal(size=2) * (rng.random(2) > 0.2), jnp.float32)
+    q = jnp.asarray(rng.normal(size=2), jnp.float32)
+    q = q / jnp.linalg.norm(q)
+    b, r, p = jnp.float32(rng.normal() * 1.5), jnp.float32(rng.normal()), jnp.float32(rng.uniform(0, 5))
+    for hard in ((g, b), (None, None)):
+        closed = projection._project_soft_2d(x, q, r, p, LOW, HIGH, *(hard if hard[0] is not None else (jnp.zeros(2), 0.0)))
+        search = projection._project_soft_bisection(x, q, r, p, LOW, HIGH, *hard)
+        assert bool(closed[2]) == bool(search[2])
+        np.testing.assert_allclose(closed[0], search[0], atol=2e-5)
+        np.testing.assert_allclose(closed[1], search[1], atol=2e-5)
 
 
 # ---------------------------------------------------------------------------- cbf_project

@@ -9,7 +9,8 @@ from conftest import tiny_config
 from envs.unicycle import Unicycle
 from nblc_jax.networks import GaussianPolicy, gaussian_log_prob
 from nblc_jax.normalizer import normalize
-from nblc_jax.trainer import make_train, make_trainer
+from nblc_jax.sharding import seed_vmap
+from nblc_jax.trainer import SEED_AXES, make_train, make_trainer
 
 ENV = Unicycle()
 
@@ -49,6 +50,34 @@ def test_vmapped_seeds_equal_separate_runs_with_the_filter():
         assert np.max(np.abs(a - b)) <= adam_bound
         assert np.mean(np.abs(a - b) <= 1e-4 + 1e-3 * np.abs(b)) >= 0.99
         assert int(ts_i.totals.cost_steps) == int(ts_v.totals.cost_steps[i])
+
+
+def _primitives(jaxpr) -> set[str]:
+    """Names of the primitives in a jaxpr and in every jaxpr nested in its equations."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            names |= _primitives(sub)
+    return names
+
+
+def test_seed_vmapped_chunk_keeps_the_warmup_branch():
+    """With SEED_AXES the seeds share one iteration counter, so the filter's warm-up switch
+    stays a `cond` in the seed-vmapped program (vmap over a batched counter makes it a select
+    that evaluates V in every step of the warm-up) and the counter stays a scalar."""
+    cfg = tiny_config(algo="nblc")
+    tr = make_trainer(cfg, ENV)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    ts = jax.jit(seed_vmap(tr.init, None, out_axes=SEED_AXES))(keys)
+    assert ts.iteration.shape == () and ts.key.shape[0] == 2
+    chunk = seed_vmap(tr.run_chunk, None, in_axes=(SEED_AXES,), out_axes=(SEED_AXES, 0))
+    assert "cond" in _primitives(jax.make_jaxpr(chunk)(ts).jaxpr)
+    ts_b = jax.jit(jax.vmap(tr.init))(keys)  # every leaf batched, the counter too
+    assert ts_b.iteration.shape == (2,)
+    assert "cond" not in _primitives(jax.make_jaxpr(jax.vmap(tr.run_chunk))(ts_b).jaxpr)
+    ts2, m = jax.jit(chunk)(ts)
+    assert int(ts2.iteration) == cfg.iters_per_eval and m["eval"]["return"].shape[0] == 2
 
 
 def test_ratio_uses_the_stored_proposal_not_the_filtered_action():
