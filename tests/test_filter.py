@@ -190,12 +190,12 @@ def test_no_nan_on_boundary_inside_hazards_and_flat_barriers(variant):
     centre = jnp.array([0.0, 0.0, 0.3, 0.0])  # inside a hazard, at its centre
     rim = jnp.array([0.5, 0.0, 0.0, 1.0])
     for h in (flat, oracle, random_barrier(0)):
-        for s in (centre, rim):
+        for s, goal in ((centre, jnp.zeros(4)), (rim, jnp.zeros(4)), (rim, rim)):  # at the goal: grad V = 0
             for mode in ("project", "reject"):
-                f = VARIANTS[variant](lambda s, a: cbf_project(
+                f = VARIANTS[variant](lambda s, a, goal: cbf_project(
                     h, ENV.dynamics, s, a, alpha=1.0, a_low=LOW, a_high=HIGH, mode=mode,
-                    V=lambda s: jnp.sum(s**2), c=0.1, s_goal=jnp.zeros(4)))
-                a, info = f(s, jnp.array([0.7, -0.4]))
+                    V=lambda x: jnp.sum((x - goal) ** 2), c=0.1, s_goal=goal))
+                a, info = f(s, jnp.array([0.7, -0.4]), goal)
                 assert np.all(np.isfinite(np.asarray(a)))
                 assert all(np.all(np.isfinite(np.asarray(v))) for v in info.values())
 
