@@ -181,18 +181,9 @@ def _project_soft_2d(x, q, r, p, low, high, g, b):
     return a, jnp.maximum(0.0, q[0] * a[0] + q[1] * a[1] + r), feasible
 
 
-def _project_soft_bisection(
-    x: Array,
-    q: Array,
-    r: Array,
-    penalty: float,
-    low: Array,
-    high: Array,
-    g: Array | None = None,
-    b: Array | None = None,
-) -> tuple[Array, Array, Array]:
-    """`project_soft` for any m: optimality is a = P_C(x - mu q) with mu = p max(0, q . a + r); q . P_C(x - mu q) is
-    non-increasing in mu, so the fixed point is unique and bracketed by
+def _project_soft_bisection(x, q, r, penalty, low, high, g=None, b=None):
+    """`project_soft` for any m. Optimality is a = P_C(x - mu q) with mu = p max(0, q . a + r);
+    q . P_C(x - mu q) is non-increasing in mu, so the fixed point is unique and bracketed by
     [0, p max(0, q . P_C(x) + r)]. Bisection narrows the bracket, and a final interpolation on it
     is exact once the bracket lies on one linear piece.
     """

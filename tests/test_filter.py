@@ -134,8 +134,9 @@ def test_soft_projection_closed_form_equals_search(seed):
     q = jnp.asarray(rng.normal(size=2), jnp.float32)
     q = q / jnp.linalg.norm(q)
     b, r, p = jnp.float32(rng.normal() * 1.5), jnp.float32(rng.normal()), jnp.float32(rng.uniform(0, 5))
-    for hard in ((g, b), (None, None)):
-        closed = projection._project_soft_2d(x, q, r, p, LOW, HIGH, *(hard if hard[0] is not None else (jnp.zeros(2), 0.0)))
+    no_halfspace = (jnp.zeros(2), jnp.float32(0.0))  # 0 . a >= 0 holds everywhere
+    for hard, as_2d in (((g, b), (g, b)), ((None, None), no_halfspace)):
+        closed = projection._project_soft_2d(x, q, r, p, LOW, HIGH, *as_2d)
         search = projection._project_soft_bisection(x, q, r, p, LOW, HIGH, *hard)
         assert bool(closed[2]) == bool(search[2])
         np.testing.assert_allclose(closed[0], search[0], atol=2e-5)
