@@ -51,8 +51,7 @@ def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array)
     kinks = jnp.where(jnp.concatenate([g, g]) == 0.0, 0.0, kinks)
     lams = jnp.concatenate([jnp.zeros(1, x.dtype), jnp.maximum(kinks, 0.0)])
     phi = dot(jnp.clip(x[None, :] + lams[:, None] * g[None, :], low, high), g)  # non-decreasing in lam
-    best = jnp.where(g > 0, high, jnp.where(g < 0, low, jnp.clip(x, low, high)))
-    feasible = dot(best, g) >= b
+    best, feasible = _box_argmax(x, g, b, low, high)
     # phi is monotone, so the kinks bracketing the crossing are the smallest one where the
     # halfspace holds and the largest one where it does not; phi is linear between them.
     above = phi >= b
@@ -67,6 +66,13 @@ def project_halfspace_box(x: Array, g: Array, b: Array, low: Array, high: Array)
     lam = jnp.where(phi[0] >= b, 0.0, lam)
     a = jnp.where(feasible, jnp.clip(x + lam * g, low, high), best)
     return a, jnp.where(feasible, lam, 0.0), feasible
+
+
+def _box_argmax(x, g, b, low, high):
+    """The box point maximising g . a (clip(x) where g_i = 0), and whether it reaches g . a >= b:
+    C is empty exactly when it does not."""
+    best = jnp.where(g > 0, high, jnp.where(g < 0, low, jnp.clip(x, low, high)))
+    return best, dot(best, g) >= b
 
 
 def project_soft(
@@ -173,10 +179,7 @@ def _project_soft_2d(x, q, r, p, low, high, g, b):
         f = jnp.where(valid, objective(a), inf)
         take = f < best
         a0_, a1_, best = jnp.where(take, a[0], a0_), jnp.where(take, a[1], a1_), jnp.minimum(f, best)
-    # C is empty when even the box point maximising g . a misses the line's side.
-    corner = [jnp.where(g[i] > 0, high[i], jnp.where(g[i] < 0, low[i], jnp.clip(x[i], low[i], high[i])))
-              for i in (0, 1)]
-    feasible = g[0] * corner[0] + g[1] * corner[1] >= b
+    corner, feasible = _box_argmax(x, g, b, low, high)
     a = jnp.stack([jnp.where(feasible, a0_, corner[0]), jnp.where(feasible, a1_, corner[1])])
     return a, jnp.maximum(0.0, q[0] * a[0] + q[1] * a[1] + r), feasible
 
