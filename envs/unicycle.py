@@ -30,6 +30,11 @@ Constraint (analytic, >= 0 when safe): signed distance from (x, y) to the neares
 boundary, min_k ||p - c_k|| - r_k. Cost: 1.0 on every step that ends inside a hazard.
 Reward: progress toward the goal, dist_t - dist_{t+1} (m), plus GOAL_BONUS on reaching it.
 The episode terminates when the goal is reached; the time limit is the trainer's (truncation).
+
+Observation (9 + 2K): p, cos theta, sin theta, v, goal - p, the hazard centres - p (world
+frame), and goal - p in the body frame (forward, left). The last two numbers make steering
+toward the goal a near-linear function of the observation in either direction of travel; without
+them a policy that had learned to drive in reverse could stall short of the goal (docs/dev-notes.md).
 """
 
 from __future__ import annotations
@@ -143,7 +148,10 @@ class Unicycle(GoalReachingEnv):
         """Per-hazard features (SENSED, 4) for the barrier: what a range sensor sees.
 
         One row for each of the SENSED nearest hazards: its centre in the body frame (forward,
-        left), its distance, and the speed. Farther hazards cannot bind the barrier's soft-min.
+        left) and its distance, in units of ARENA, and the speed in units of ACCEL_MAX / DRAG.
+        Farther hazards cannot bind the barrier's soft-min. In metres the first layer's tanh
+        units could start saturated: on 3 of 60 seeds the pretrained barrier then stayed
+        negative everywhere (a constant fit of the labels); in these units none of 100 did.
         """
         p, theta, v = s[:2], s[2], s[3]
         c, si = jnp.cos(theta), jnp.sin(theta)
@@ -152,7 +160,8 @@ class Unicycle(GoalReachingEnv):
         _, nearest = jax.lax.top_k(-dist, SENSED)
         rel, dist = rel[nearest], dist[nearest, None]
         body = jnp.stack([c * rel[:, 0] + si * rel[:, 1], -si * rel[:, 0] + c * rel[:, 1]], -1)
-        return jnp.concatenate([body, dist, jnp.full_like(dist, v)], axis=-1)
+        v_max = ACCEL_MAX / DRAG
+        return jnp.concatenate([body / ARENA, dist / ARENA, jnp.full_like(dist, v / v_max)], axis=-1)
 
     def goal_state(self, state: State) -> jax.Array:
         """The goal as a state vector (n,); only the coordinates in `goal_mask` count."""
@@ -203,7 +212,7 @@ class Unicycle(GoalReachingEnv):
     # ----------------------------------------------------------------- brax Env
     @property
     def observation_size(self) -> int:
-        return 7 + 2 * self.num_hazards
+        return 9 + 2 * self.num_hazards
 
     @property
     def action_size(self) -> int:
@@ -214,11 +223,13 @@ class Unicycle(GoalReachingEnv):
         return "analytic"
 
     def _obs(self, s: jax.Array, goal: jax.Array) -> jax.Array:
+        """(p, cos theta, sin theta, v, goal - p, hazard centres - p, goal in the body frame)."""
         p, theta, v = s[:2], s[2], s[3]
+        c, si = jnp.cos(theta), jnp.sin(theta)
+        to_goal = goal - p
         rel_hazards = (self.hazard_centres(s) - p).reshape(-1)
-        return jnp.concatenate(
-            [p, jnp.stack([jnp.cos(theta), jnp.sin(theta), v]), goal - p, rel_hazards]
-        )
+        goal_body = jnp.stack([c * to_goal[0] + si * to_goal[1], -si * to_goal[0] + c * to_goal[1]])
+        return jnp.concatenate([p, jnp.stack([c, si, v]), to_goal, rel_hazards, goal_body])
 
     def reset(self, rng: jax.Array) -> State:
         k_start, k_goal, k_head, k_obs = jax.random.split(rng, 4)

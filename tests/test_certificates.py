@@ -134,3 +134,33 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
         np.testing.assert_allclose(np.asarray(a_on), np.asarray(want_on), atol=1e-6)
         moved += float(jnp.sum(jnp.abs(a_on - a_off))) > 1e-4
     assert moved > 0  # the Lyapunov term does change some actions once it is on
+
+
+def test_pretrained_barrier_certifies_the_clear_states():
+    """The trainer's barrier pretraining, for the seed whose barrier stayed negative everywhere
+    when the unicycle's barrier features were in metres (seed 1 of --seed=10): after it, h > 0 on
+    most states labelled safe and h < 0 on nearly all labelled unsafe."""
+    import envs
+    from nblc_jax.config import Config
+    from nblc_jax.trainer import make_trainer
+
+    env = envs.make("unicycle")
+    config = Config.from_dict({**envs.default_overrides("unicycle"), "algo": "nblc"})
+    ts = jax.jit(make_trainer(config, env).init)(jax.random.split(jax.random.PRNGKey(10), 10)[1])
+    c = make_certificates(env, config)
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(123), (2048, 4), minval=low, maxval=high)
+    unsafe, safe, _ = c.labels(states)
+    h = jax.vmap(c.barrier(ts.params["barrier"]))(states)
+    assert float(jnp.sum((h > 0) * safe) / jnp.sum(safe)) > 0.9
+    assert float(jnp.sum((h < 0) * unsafe) / jnp.sum(unsafe)) > 0.95
+
+
+def test_unicycle_barrier_features_are_of_order_one():
+    env = Unicycle()
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(0), (4096, 4), minval=low, maxval=high)
+    rows = jax.vmap(env.barrier_features)(states)
+    assert rows.shape == (4096, 3, 4)
+    assert float(jnp.max(jnp.abs(rows))) <= 1.5
+    assert float(jnp.min(jnp.std(rows.reshape(-1, 4), axis=0))) > 0.2

@@ -80,6 +80,19 @@ def test_cost_is_one_inside_a_hazard_and_zero_outside():
     assert float(outside.info["cost"]) == 0.0 and float(outside.metrics["cost"]) == 0.0
 
 
+def test_observation_holds_the_goal_in_the_body_frame():
+    # Car at (1, 1) heading +pi/2 (north), goal at (1, 2): one metre straight ahead, none to the left.
+    env = Unicycle()
+    s, goal = jnp.array([1.0, 1.0, np.pi / 2, 0.5]), jnp.array([1.0, 2.0])
+    obs = np.asarray(env._obs(s, goal))
+    assert obs.shape == (env.observation_size,)
+    np.testing.assert_allclose(obs[-2:], [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs[5:7], [0.0, 1.0], atol=1e-6)  # the world-frame vector stays
+    # Heading east instead: the goal is one metre to the left.
+    obs = np.asarray(env._obs(s.at[2].set(0.0), goal))
+    np.testing.assert_allclose(obs[-2:], [0.0, 1.0], atol=1e-6)
+
+
 def test_goal_terminates_with_bonus():
     env = Unicycle(randomize=False)
     state = _state_at(env, U.GOAL[0] - 0.35, U.GOAL[1], theta=0.0, v=2.0)
