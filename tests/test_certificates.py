@@ -130,8 +130,9 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
         else:
             want_off = a  # no barrier and no Lyapunov term yet: the proposal passes
             want_on, _ = clf_project(V, env.dynamics, s, a, **box, **lyap)
-        np.testing.assert_allclose(np.asarray(a_off), np.asarray(want_off), atol=1e-6)
-        np.testing.assert_allclose(np.asarray(a_on), np.asarray(want_on), atol=1e-6)
+        # jit and eager differ in float32 rounding by ~1e-6; the Lyapunov term moves by > 1e-4.
+        np.testing.assert_allclose(np.asarray(a_off), np.asarray(want_off), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a_on), np.asarray(want_on), atol=1e-5)
         moved += float(jnp.sum(jnp.abs(a_on - a_off))) > 1e-4
     assert moved > 0  # the Lyapunov term does change some actions once it is on
 
