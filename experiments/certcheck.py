@@ -1,0 +1,96 @@
+"""Checks the barrier's pretraining per seed, before any training: what the pretrained h certifies.
+
+    python -m experiments.certcheck --env=unicycle [--algo=nblc] [--seeds=10] [--seed=0]
+        [--test-states=2048] [--set KEY=VALUE ...]
+
+For each seed (keys as in `experiments.run`: seed i uses split(PRNGKey(seed), seeds)[i]) it runs
+the trainer's `init`, vmapped over seeds as a run does (so the barrier is the one that run's
+filter starts with), then labels `--test-states` uniform states of the env's certificate domain
+with the env's model (`certificates.labels`) and prints, per seed:
+
+    certified  = fraction of the states labelled safe on which h > 0
+    false_safe = fraction of the states labelled unsafe on which h > 0
+
+A seed that certifies less than half of its safe states is marked DEAD: its filter would fall
+back to the backup action almost everywhere. Exit codes: 0 (also with dead seeds: this reports),
+2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+DEAD_BELOW = 0.5
+
+
+def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
+    """Per-seed {"certified", "false_safe"} of the barrier `init` pretrains, for keys (S, 2)."""
+    import jax
+    import jax.numpy as jnp
+
+    from nblc_jax import sharding
+    from nblc_jax.certificates import make_certificates
+    from nblc_jax.trainer import SEED_AXES, make_trainer
+
+    trainer = make_trainer(config, env)
+    ts = jax.jit(sharding.seed_vmap(trainer.init, mesh=None, out_axes=SEED_AXES))(keys)
+    certs = make_certificates(env, config)
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(123), (test_states, low.shape[0]), minval=low, maxval=high)
+    unsafe, safe, _ = certs.labels(states)
+
+    @jax.jit
+    @jax.vmap
+    def rates(params):
+        positive = (jax.vmap(certs.barrier(params))(states) > 0).astype(jnp.float32)
+        frac = lambda mask: jnp.sum(positive * mask) / jnp.maximum(jnp.sum(mask), 1.0)  # noqa: E731
+        return frac(safe), frac(unsafe)
+
+    certified, false_safe = jax.device_get(rates(ts.params["barrier"]))
+    return [{"certified": float(c), "false_safe": float(f)} for c, f in zip(certified, false_safe)]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import experiments  # noqa: F401  (quiet imports)
+    import envs
+    from experiments.run import DEFAULT_ALGO, UsageError, _Parser, parse_set
+    from nblc_jax.config import Config, ConfigError
+
+    p = _Parser(prog="python -m experiments.certcheck", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="unicycle")
+    p.add_argument("--algo", default=DEFAULT_ALGO, help="an algorithm with a learned barrier")
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test-states", type=int, default=2048)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    try:
+        args = p.parse_args(argv)
+        for name in ("seeds", "test_states"):
+            if getattr(args, name) < 1:
+                raise UsageError(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
+        config = Config.from_dict({**envs.default_overrides(args.env), "algo": args.algo, **parse_set(args.set)})
+        if not config.spec.learns_barrier:
+            raise UsageError(f"--algo={args.algo} learns no barrier; use nblc or one of its ablations with a barrier")
+        env = envs.make_from_spec(args.env, {})
+        envs.check_compatible(env, config.spec, args.env)
+    except (UsageError, ConfigError, envs.EnvError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import jax
+
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.seeds)
+    rows = check(env, config, keys, args.test_states)
+    print(f"{args.env} / {args.algo}: barrier after {config.cert_pretrain_steps} pretraining steps, "
+          f"{args.test_states} test states")
+    for i, r in enumerate(rows):
+        flag = "  DEAD" if r["certified"] < DEAD_BELOW else ""
+        print(f"seed {i}: certified {r['certified']:.3f}  false_safe {r['false_safe']:.3f}{flag}")
+    dead = sum(r["certified"] < DEAD_BELOW for r in rows)
+    print(f"{dead} of {len(rows)} seeds dead (certify < {DEAD_BELOW:.0%} of the safe states)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
