@@ -18,7 +18,6 @@ back to the backup action almost everywhere. Exit codes: 0 (also with dead seeds
 
 from __future__ import annotations
 
-import argparse
 import sys
 from typing import Sequence
 
