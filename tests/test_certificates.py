@@ -138,23 +138,19 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
 
 
 def test_pretrained_barrier_certifies_the_clear_states():
-    """The trainer's barrier pretraining, for the seed whose barrier stayed negative everywhere
-    when the unicycle's barrier features were in metres (seed 1 of --seed=10): after it, h > 0 on
-    most states labelled safe and h < 0 on nearly all labelled unsafe."""
+    """The trainer's barrier pretraining (through `experiments.certcheck.check`, which runs a
+    run's init), for the seed whose barrier stayed negative everywhere when the unicycle's
+    barrier features were in metres (seed 1 of --seed=10): after it, h > 0 on most states
+    labelled safe and on almost none labelled unsafe."""
     import envs
+    from experiments.certcheck import check
     from nblc_jax.config import Config
-    from nblc_jax.trainer import make_trainer
 
     env = envs.make("unicycle")
     config = Config.from_dict({**envs.default_overrides("unicycle"), "algo": "nblc"})
-    ts = jax.jit(make_trainer(config, env).init)(jax.random.split(jax.random.PRNGKey(10), 10)[1])
-    c = make_certificates(env, config)
-    low, high = env.cert_domain
-    states = jax.random.uniform(jax.random.PRNGKey(123), (2048, 4), minval=low, maxval=high)
-    unsafe, safe, _ = c.labels(states)
-    h = jax.vmap(c.barrier(ts.params["barrier"]))(states)
-    assert float(jnp.sum((h > 0) * safe) / jnp.sum(safe)) > 0.9
-    assert float(jnp.sum((h < 0) * unsafe) / jnp.sum(unsafe)) > 0.95
+    (row,) = check(env, config, jax.random.split(jax.random.PRNGKey(10), 10)[1:2], 2048)
+    assert row["certified"] > 0.9
+    assert row["false_safe"] < 0.05
 
 
 def test_unicycle_barrier_features_are_of_order_one():

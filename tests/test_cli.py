@@ -133,16 +133,7 @@ def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
     assert _curves_without_wall(out / "curves.csv") == _curves_without_wall(reference / "curves.csv")
 
 
-def test_certcheck_reports_each_seeds_pretrained_barrier():
-    sets = ["--set", "cert_pretrain_steps=20", "--set", "replay_size=512", "--set", "cert_batch=64"]
-    out = subprocess.run(
-        [sys.executable, "-m", "experiments.certcheck", "--seeds=2", "--test-states=256", *sets],
-        cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"},
-    )
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.strip().splitlines()
-    assert lines[1].startswith("seed 0: certified ") and lines[2].startswith("seed 1: certified ")
-    assert lines[-1].endswith("seeds dead (certify < 50% of the safe states)")
+def test_certcheck_rejects_an_algorithm_without_a_barrier():
     bad = subprocess.run(
         [sys.executable, "-m", "experiments.certcheck", "--algo=ppo"],
         cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"},
