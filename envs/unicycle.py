@@ -33,8 +33,9 @@ The episode terminates when the goal is reached; the time limit is the trainer's
 
 Observation (9 + 2K): p, cos theta, sin theta, v, goal - p, the hazard centres - p (world
 frame), and goal - p in the body frame (forward, left). The last two numbers make steering
-toward the goal a near-linear function of the observation in either direction of travel; without
-them a policy that had learned to drive in reverse could stall short of the goal (docs/dev-notes.md).
+toward the goal a near-linear function of the observation in either direction of travel;
+without them a policy that had learned to drive in reverse could stall short of the goal
+(docs/dev-notes.md).
 """
 
 from __future__ import annotations
@@ -57,6 +58,12 @@ START = jnp.array([-2.5, -2.5])
 GOAL = jnp.array([2.5, 2.5])
 ARENA = 3.5  # half-width of the box the certificates sample states from
 SENSED = 3  # nearest hazards the barrier sees
+
+
+def _body_frame(c: jax.Array, si: jax.Array, rel: jax.Array) -> jax.Array:
+    """World-frame vectors rel (..., 2) in the body frame of heading (cos, sin) = (c, si):
+    (forward, left)."""
+    return jnp.stack([c * rel[..., 0] + si * rel[..., 1], -si * rel[..., 0] + c * rel[..., 1]], -1)
 
 
 class Unicycle(GoalReachingEnv):
@@ -159,9 +166,10 @@ class Unicycle(GoalReachingEnv):
         dist = jnp.sqrt(jnp.sum(rel**2, axis=-1) + 1e-12)
         _, nearest = jax.lax.top_k(-dist, SENSED)
         rel, dist = rel[nearest], dist[nearest, None]
-        body = jnp.stack([c * rel[:, 0] + si * rel[:, 1], -si * rel[:, 0] + c * rel[:, 1]], -1)
+        body = _body_frame(c, si, rel)
         v_max = ACCEL_MAX / DRAG
-        return jnp.concatenate([body / ARENA, dist / ARENA, jnp.full_like(dist, v / v_max)], axis=-1)
+        speed = jnp.full_like(dist, v / v_max)
+        return jnp.concatenate([body / ARENA, dist / ARENA, speed], axis=-1)
 
     def goal_state(self, state: State) -> jax.Array:
         """The goal as a state vector (n,); only the coordinates in `goal_mask` count."""
@@ -228,7 +236,7 @@ class Unicycle(GoalReachingEnv):
         c, si = jnp.cos(theta), jnp.sin(theta)
         to_goal = goal - p
         rel_hazards = (self.hazard_centres(s) - p).reshape(-1)
-        goal_body = jnp.stack([c * to_goal[0] + si * to_goal[1], -si * to_goal[0] + c * to_goal[1]])
+        goal_body = _body_frame(c, si, to_goal)
         return jnp.concatenate([p, jnp.stack([c, si, v]), to_goal, rel_hazards, goal_body])
 
     def reset(self, rng: jax.Array) -> State:

@@ -151,13 +151,3 @@ def test_pretrained_barrier_certifies_the_clear_states():
     (row,) = check(env, config, jax.random.split(jax.random.PRNGKey(10), 10)[1:2], 2048)
     assert row["certified"] > 0.9
     assert row["false_safe"] < 0.05
-
-
-def test_unicycle_barrier_features_are_of_order_one():
-    env = Unicycle()
-    low, high = env.cert_domain
-    states = jax.random.uniform(jax.random.PRNGKey(0), (4096, 4), minval=low, maxval=high)
-    rows = jax.vmap(env.barrier_features)(states)
-    assert rows.shape == (4096, 3, 4)
-    assert float(jnp.max(jnp.abs(rows))) <= 1.5
-    assert float(jnp.min(jnp.std(rows.reshape(-1, 4), axis=0))) > 0.2

@@ -93,6 +93,16 @@ def test_observation_holds_the_goal_in_the_body_frame():
     np.testing.assert_allclose(obs[-2:], [0.0, 1.0], atol=1e-6)
 
 
+def test_unicycle_barrier_features_are_of_order_one():
+    env = Unicycle()
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(0), (4096, 4), minval=low, maxval=high)
+    rows = jax.vmap(env.barrier_features)(states)
+    assert rows.shape == (4096, 3, 4)
+    assert float(jnp.max(jnp.abs(rows))) <= 1.5
+    assert float(jnp.min(jnp.std(rows.reshape(-1, 4), axis=0))) > 0.2
+
+
 def test_goal_terminates_with_bonus():
     env = Unicycle(randomize=False)
     state = _state_at(env, U.GOAL[0] - 0.35, U.GOAL[1], theta=0.0, v=2.0)
