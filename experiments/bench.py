@@ -38,6 +38,12 @@ import envs
 from nblc_jax import sharding
 from nblc_jax.config import Config
 from nblc_jax.trainer import SEED_AXES, make_trainer
+from nblc_jax.xla_options import compiler_options
+
+
+def jit(fn, **kwargs):
+    """jax.jit with the project's compiler options (`nblc_jax.xla_options`), as a run compiles."""
+    return jax.jit(fn, compiler_options=compiler_options(), **kwargs)
 
 # The settings of NOTES' Brax reference run, in Brax's terms; the published inverted-pendulum
 # hyperparameters. Our trainer gets the same sizes: one iteration collects
@@ -67,9 +73,9 @@ def run_ours(env, cfg: Config, seed: int) -> dict:
     tr = make_trainer(cfg, env)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
-    init = jax.jit(tr.init).lower(key).compile()
+    init = jit(tr.init).lower(key).compile()
     ts = init(key)
-    chunk = jax.jit(tr.run_chunk).lower(ts).compile()
+    chunk = jit(tr.run_chunk).lower(ts).compile()
     compile_s = time.perf_counter() - t0
     returns, t_train = [], 0.0
     for _ in range(cfg.num_evals):
@@ -138,7 +144,7 @@ def compiled_stats(compiled) -> dict:
 def time_program(fn, state, repeats: int) -> tuple[list[float], dict]:
     """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls."""
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(state).compile()
+    compiled = jit(fn).lower(state).compile()
     compile_s = time.perf_counter() - t0
     state = compiled(state)
     jax.block_until_ready(state)
@@ -158,7 +164,7 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     if mesh is not None:
         keys = sharding.shard_seeds(keys, mesh)
-    ts = jax.jit(sharding.seed_vmap(tr.init, mesh, out_axes=SEED_AXES))(keys)
+    ts = jit(sharding.seed_vmap(tr.init, mesh, out_axes=SEED_AXES))(keys)
     chunk = sharding.seed_vmap(lambda t: tr.run_chunk(t)[0], mesh, in_axes=(SEED_AXES,), out_axes=SEED_AXES)
     times, stats = time_program(chunk, ts, repeats)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
@@ -168,7 +174,7 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
 def measure_rollout(env, cfg: Config, repeats: int) -> dict:
     """env-steps/s of rollouts alone: env step, policy forward and (if the algo has one) filter."""
     tr = make_trainer(cfg, env)
-    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    ts = jit(tr.init)(jax.random.PRNGKey(0))
 
     def rollouts(ts):
         def body(_, t):
@@ -267,8 +273,8 @@ def bench_devices(args) -> dict:
 def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
     """Peak device bytes after one chunk and after `chunks` chunks of the same compiled program."""
     tr = make_trainer(cfg, env)
-    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
-    chunk = jax.jit(tr.run_chunk).lower(ts).compile()
+    ts = jit(tr.init)(jax.random.PRNGKey(0))
+    chunk = jit(tr.run_chunk).lower(ts).compile()
 
     def stats():
         s = jax.devices()[0].memory_stats() or {}
@@ -330,7 +336,7 @@ def bench_algos(args) -> dict:
             vmap = functools.partial(sharding.seed_vmap, mesh=None, in_axes=(SEED_AXES,), out_axes=SEED_AXES)
             vmap_init = functools.partial(sharding.seed_vmap, mesh=None, out_axes=SEED_AXES)
         t0 = time.perf_counter()
-        init = jax.jit(vmap_init(tr.init)).lower(keys).compile()
+        init = jit(vmap_init(tr.init)).lower(keys).compile()
         compile_s = time.perf_counter() - t0
         t1 = time.perf_counter()
         ts0 = jax.block_until_ready(init(keys))
@@ -340,7 +346,7 @@ def bench_algos(args) -> dict:
         def schedule(t, tr=tr, n=iters):
             return jax.lax.fori_loop(0, n, lambda _, x: tr.iteration(x), t)
 
-        run = jax.jit(vmap(schedule)).lower(ts0).compile()
+        run = jit(vmap(schedule)).lower(ts0).compile()
         steps = args.seeds * iters * cfg.batch_size
         compiled[algo] = (run, ts0, steps, compile_s + time.perf_counter() - t0, init_s)
     rows = {a: [] for a in algos}

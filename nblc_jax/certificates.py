@@ -148,7 +148,7 @@ class Certificates(NamedTuple):
     lyapunov_loss: Callable[..., tuple[Array, dict[str, Array]]]
     init_buffers: Callable[[Array], CertBuffers]
     update_buffers: Callable[[CertBuffers, Array, Array], CertBuffers]
-    sample_batch: Callable[[Array, CertBuffers], tuple[Array, Array]]
+    sample_batch: Callable[..., tuple[Array, Array]]  # (key, bufs, visited=True) -> (states, g)
 
 
 def _probe_actions(m: int) -> Array:
@@ -299,11 +299,17 @@ def make_certificates(env, config) -> Certificates:
             replay_add(bufs.visited, near, clearance(near)),
         )
 
-    def sample_batch(key, bufs):
-        """cert_batch labelled states: half from the domain buffer, half near visited states."""
+    def sample_batch(key, bufs, visited=True):
+        """cert_batch labelled states: half from the domain buffer, half near visited states.
+
+        visited=False (static) returns the domain half alone, for callers that know no state
+        has been visited yet (the pretraining): the full batch would repeat each of its states.
+        """
         k_dom, k_vis = jax.random.split(key)
         half = config.cert_batch // 2
         s_dom, g_dom = replay_sample(bufs.domain, k_dom, config.cert_batch - half)
+        if not visited:
+            return s_dom, g_dom
         s_vis, g_vis = replay_sample(bufs.visited, k_vis, half)
         empty = bufs.visited.size == 0  # until states are visited, both halves are uniform
         s_vis = jnp.where(empty, s_dom[:half], s_vis)

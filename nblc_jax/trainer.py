@@ -372,7 +372,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states.
 
         This is the barrier's warm-up: it takes no env steps, and the filter trusts h from the
-        first step of training on. V needs transitions and starts untrained.
+        first step of training on. V needs transitions and starts untrained. No state has been
+        visited yet, so each step draws the domain half of a batch only: the other half would
+        repeat its states, and the mean loss is the same without them, at half the cost.
         """
         if config.cert_pretrain_steps == 0:
             return params
@@ -380,7 +382,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         def step(carry, k):
             p, opt = carry
-            grads = jax.grad(lambda p: certs.barrier_loss(p, *certs.sample_batch(k, bufs))[0])(p)
+            grads = jax.grad(lambda p: certs.barrier_loss(p, *certs.sample_batch(k, bufs, False))[0])(p)
             updates, opt = tx.update(grads, opt, p)
             return (optax.apply_updates(p, updates), opt), None
 
