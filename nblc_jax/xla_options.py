@@ -23,8 +23,10 @@ _CPU_OPTIONS = (("xla_cpu_experimental_ynn_fusion_type", "LIBRARY_FUSION_TYPE_DO
 def _supported(backend: str) -> bool:
     if backend != "cpu":
         return False
-    try:  # one tiny compile: a jaxlib that lacks the option rejects it here
-        jax.jit(jnp.sum, compiler_options=dict(_CPU_OPTIONS)).lower(jnp.zeros(2)).compile()
+    try:  # one tiny compile for the CPU: a jaxlib that lacks the option rejects it here
+        cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+        x = jax.ShapeDtypeStruct((2,), jnp.float32, sharding=cpu)
+        jax.jit(jnp.sum, compiler_options=dict(_CPU_OPTIONS)).lower(x).compile()
     except Exception:  # noqa: BLE001 - any rejection means: compile without it
         return False
     return True
