@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 Array = jax.Array
-_BISECTIONS = 10  # rounds of the general-m soft projection before its exact final step
+_BISECTIONS = 24  # rounds of the general-m soft projection before its final interpolation
 
 
 def dot(x: Array, y: Array) -> Array:
@@ -188,7 +188,9 @@ def _project_soft_bisection(x, q, r, penalty, low, high, g=None, b=None):
     """`project_soft` for any m. Optimality is a = P_C(x - mu q) with mu = p max(0, q . a + r);
     q . P_C(x - mu q) is non-increasing in mu, so the fixed point is unique and bracketed by
     [0, p max(0, q . P_C(x) + r)]. Bisection narrows the bracket, and a final interpolation on it
-    is exact once the bracket lies on one linear piece.
+    is exact once the bracket lies on one linear piece. With a hard halfspace the pieces can be
+    short: after 10 rounds a bracket still straddling a kink left a = 0.29596 where the optimum
+    is 0.29648 (a property-test case); 24 rounds leave a bracket of 2^-24 of the first one.
     """
 
     def project_c(y):

@@ -3,9 +3,9 @@
 On CPU, jaxlib 0.10 hands every reduction to a YNNPACK kernel of its own, a sum over two actions
 included: about 100 us for (1280, 16, 2) floats, where XLA's own loop fuses it with its
 neighbours for a sixth of that. The safety filter, the certificates and their gradients reduce
-over actions, goal coordinates and hazards at every env step, so this costs `nblc` about an
-eighth of its CPU time and `ppo` about a twelfth (docs/performance.md). `compiler_options()`
-keeps YNNPACK for matrix products only. Elsewhere (GPU, or a jaxlib without the option) it is
+over actions, goal coordinates and hazards at every env step: with the option, `nblc` trains
+13-29% faster on CPU and `ppo` 9% (docs/performance.md). `compiler_options()` keeps YNNPACK for
+matrix products only. Elsewhere (GPU, or a jaxlib without the option) it is
 empty, so passing it is always safe. The options change no result beyond float rounding.
 """
 

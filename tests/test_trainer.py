@@ -31,24 +31,36 @@ def test_vmapped_seeds_equal_separate_runs():
 
 
 def test_vmapped_seeds_equal_separate_runs_with_the_filter():
-    """Same for nblc, over init (which pretrains the certificates) and one iteration. A parameter
-    may differ by up to the Adam steps it took: vmap changes reduction order, and Adam, dividing
-    by sqrt(v), turns a 1e-7 difference in a near-zero gradient (the sparse Lyapunov and barrier
-    hinges) into a step of +-lr. So the bound is 2 lr per update, and all but a few entries must
-    still agree to float noise."""
+    """Same for nblc, over init (which pretrains the barrier) and one iteration. After init every
+    parameter agrees to float noise. After the iteration a parameter may differ by up to the Adam
+    steps it took: vmap changes reduction order, and Adam, dividing by sqrt(v), turns a 1e-7
+    difference in a near-zero gradient into a step of +-lr, most of all in its first steps (the
+    certificates' optimiser starts fresh in the first iteration, where a step is lr * sign(g)).
+    The barrier's hinge gradients are sparse (most labelled states meet their margins), so for
+    it only the Adam bound holds (on this key about a fifth of its entries of seed 0 differ, each
+    by < lr); the policy, value and Lyapunov networks must still agree to float noise."""
     cfg = tiny_config(algo="nblc")
     tr = make_trainer(cfg, ENV)
-    run = lambda k: tr.iteration(tr.init(k))  # noqa: E731
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    ts_v = jax.jit(jax.vmap(run))(keys)
+    init_v = jax.jit(jax.vmap(tr.init))(keys)
+    ts_v = jax.jit(jax.vmap(tr.iteration))(init_v)
     updates = cfg.num_minibatches * cfg.num_epochs + cfg.cert_pretrain_steps
     adam_bound = 2 * updates * max(cfg.learning_rate, cfg.cert_lr)
+
+    def agreement(a, b):
+        return np.mean(np.abs(a - b) <= 1e-4 + 1e-3 * np.abs(b))
+
     for i in range(2):
-        ts_i = jax.jit(run)(keys[i])
-        a = np.concatenate([np.ravel(x) for x in jax.tree.leaves(ts_i.params)])
-        b = np.concatenate([np.ravel(x[i]) for x in jax.tree.leaves(ts_v.params)])
-        assert np.max(np.abs(a - b)) <= adam_bound
-        assert np.mean(np.abs(a - b) <= 1e-4 + 1e-3 * np.abs(b)) >= 0.99
+        init_i = jax.jit(tr.init)(keys[i])
+        ts_i = jax.jit(tr.iteration)(init_i)
+        for name in init_i.params:
+            flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])  # noqa: E731
+            a0, b0 = flat(init_i.params[name]), flat(jax.tree.map(lambda x: x[i], init_v.params[name]))
+            assert agreement(a0, b0) >= 0.999, name
+            a, b = flat(ts_i.params[name]), flat(jax.tree.map(lambda x: x[i], ts_v.params[name]))
+            assert np.max(np.abs(a - b)) <= adam_bound, name
+            if name != "barrier":
+                assert agreement(a, b) >= 0.99, name
         assert int(ts_i.totals.cost_steps) == int(ts_v.totals.cost_steps[i])
 
 
