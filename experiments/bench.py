@@ -38,12 +38,7 @@ import envs
 from nblc_jax import sharding
 from nblc_jax.config import Config
 from nblc_jax.trainer import SEED_AXES, make_trainer
-from nblc_jax.xla_options import compiler_options
-
-
-def jit(fn, **kwargs):
-    """jax.jit with the project's compiler options (`nblc_jax.xla_options`), as a run compiles."""
-    return jax.jit(fn, compiler_options=compiler_options(), **kwargs)
+from nblc_jax.xla_options import jit  # jax.jit with the options a run compiles with
 
 # The settings of NOTES' Brax reference run, in Brax's terms; the published inverted-pendulum
 # hyperparameters. Our trainer gets the same sizes: one iteration collects

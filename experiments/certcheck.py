@@ -32,11 +32,11 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
     from nblc_jax import sharding
     from nblc_jax.certificates import make_certificates
     from nblc_jax.trainer import SEED_AXES, make_trainer
-    from nblc_jax.xla_options import compiler_options
+    from nblc_jax.xla_options import jit
 
     trainer = make_trainer(config, env)
     init = sharding.seed_vmap(trainer.init, mesh=None, out_axes=SEED_AXES)
-    ts = jax.jit(init, compiler_options=compiler_options())(keys)  # as a run compiles it
+    ts = jit(init)(keys)  # as a run compiles it
     certs = make_certificates(env, config)
     low, high = env.cert_domain
     states = jax.random.uniform(jax.random.PRNGKey(123), (test_states, low.shape[0]), minval=low, maxval=high)

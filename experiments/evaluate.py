@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     from nblc_jax.checkpoint import Checkpointer
     from nblc_jax.config import Config, ConfigError, load_json_object
     from nblc_jax.trainer import SEED_AXES, has_goal_metric, make_trainer
-    from nblc_jax.xla_options import compiler_options
+    from nblc_jax.xla_options import jit
 
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir")
@@ -115,8 +115,7 @@ def main(argv=None) -> int:
     like = jax.eval_shape(jax.vmap(trainer.init, out_axes=SEED_AXES), keys)
     ts, extra = ckpt.restore(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like))
     ckpt.close()
-    evaluate = jax.jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2,
-                       compiler_options=compiler_options())
+    evaluate = jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2)
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
     summary = M.eval_summary(ev, has_goal_metric(env))
     print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]), **summary}, indent=2))

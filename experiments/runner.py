@@ -26,7 +26,7 @@ from nblc_jax import sharding
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, has_goal_metric, make_trainer
-from nblc_jax.xla_options import compiler_options
+from nblc_jax.xla_options import jit
 
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
@@ -91,7 +91,7 @@ class Run:
         t0 = time.perf_counter()
         compiled = {}
         if self.mesh.size > 1:
-            compiled["init"] = jax.jit(init, compiler_options=compiler_options()).lower(keys).compile()
+            compiled["init"] = jit(init).lower(keys).compile()
             abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                     abstract, compiled["init"].output_shardings)
         jobs = {
@@ -101,9 +101,7 @@ class Run:
         }
         jobs = {k: v for k, v in jobs.items() if k not in compiled}
         with ThreadPoolExecutor(len(jobs)) as pool:
-            opts = compiler_options()
-            futures = {k: pool.submit(lambda f, a: jax.jit(f, compiler_options=opts).lower(*a).compile(), f, a)
-                       for k, (f, a) in jobs.items()}
+            futures = {k: pool.submit(lambda f, a: jit(f).lower(*a).compile(), f, a) for k, (f, a) in jobs.items()}
             compiled.update({k: fut.result() for k, fut in futures.items()})
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled

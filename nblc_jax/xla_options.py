@@ -1,4 +1,4 @@
-"""XLA compiler options for this project's programs: `jax.jit(f, compiler_options=compiler_options())`.
+"""XLA compiler options for this project's programs: `jit(f)` = `jax.jit(f, compiler_options=compiler_options())`.
 
 On CPU, jaxlib 0.10 hands every reduction to a YNNPACK kernel of its own, a sum over two actions
 included: about 100 us for (1280, 16, 2) floats, where XLA's own loop fuses it with its
@@ -36,3 +36,8 @@ def compiler_options(backend: str | None = None) -> dict[str, str]:
     """The options for programs compiled for `backend` (default: JAX's default backend)."""
     backend = backend or jax.default_backend()
     return dict(_CPU_OPTIONS) if _supported(backend) else {}
+
+
+def jit(fn, **kwargs):
+    """`jax.jit(fn, **kwargs)` with `compiler_options()`: how the CLI compiles every program."""
+    return jax.jit(fn, compiler_options=compiler_options(), **kwargs)
