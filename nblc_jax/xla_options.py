@@ -5,8 +5,8 @@ included: about 100 us for (1280, 16, 2) floats, where XLA's own loop fuses it w
 neighbours for a sixth of that. The safety filter, the certificates and their gradients reduce
 over actions, goal coordinates and hazards at every env step: with the option, `nblc` trains
 13-29% faster on CPU and `ppo` 9% (docs/performance.md). `compiler_options()` keeps YNNPACK for
-matrix products only. Elsewhere (GPU, or a jaxlib without the option) it is
-empty, so passing it is always safe. The options change no result beyond float rounding.
+matrix products only. Elsewhere (GPU, or a jaxlib without the option) it is empty, so passing
+it is always safe. The options change no result beyond float rounding.
 """
 
 from __future__ import annotations

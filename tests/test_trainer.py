@@ -50,14 +50,16 @@ def test_vmapped_seeds_equal_separate_runs_with_the_filter():
     def agreement(a, b):
         return np.mean(np.abs(a - b) <= 1e-4 + 1e-3 * np.abs(b))
 
+    def flat(tree, seed=None):
+        return np.concatenate([np.ravel(x if seed is None else x[seed]) for x in jax.tree.leaves(tree)])
+
     for i in range(2):
         init_i = jax.jit(tr.init)(keys[i])
         ts_i = jax.jit(tr.iteration)(init_i)
         for name in init_i.params:
-            flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])  # noqa: E731
-            a0, b0 = flat(init_i.params[name]), flat(jax.tree.map(lambda x: x[i], init_v.params[name]))
+            a0, b0 = flat(init_i.params[name]), flat(init_v.params[name], i)
             assert agreement(a0, b0) >= 0.999, name
-            a, b = flat(ts_i.params[name]), flat(jax.tree.map(lambda x: x[i], ts_v.params[name]))
+            a, b = flat(ts_i.params[name]), flat(ts_v.params[name], i)
             assert np.max(np.abs(a - b)) <= adam_bound, name
             if name != "barrier":
                 assert agreement(a, b) >= 0.99, name
