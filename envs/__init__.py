@@ -148,6 +148,50 @@ def _make_from_import_path(path: str, kwargs: dict[str, Any]) -> Env:
     return env
 
 
+class CostOnly(Env):
+    """An env seen as an outside safe-RL task sees it: the Brax members, its step length and the
+    cost in its state, nothing of the constrained protocol (no model, constraint, backup, goal).
+
+    Unlike `brax.envs.Wrapper`, which forwards every attribute to the env it wraps, this hides
+    them, so `nblc` learns its barrier from experience (`nblc_jax.experience`). The states are
+    the env's own: the physics stays in `pipeline_state` (or `data`), as in any Brax env.
+    """
+
+    def __init__(self, env: Env):
+        self._env = env
+
+    def reset(self, rng: jax.Array):
+        return self._env.reset(rng)
+
+    def step(self, state, action: jax.Array):
+        return self._env.step(state, action)
+
+    @property
+    def observation_size(self) -> int:
+        return self._env.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self._env.action_size
+
+    @property
+    def backend(self) -> str:
+        return getattr(self._env, "backend", "unknown")
+
+    @property
+    def dt(self) -> float:
+        return self._env.dt
+
+    @property
+    def unwrapped(self) -> Env:
+        return self._env
+
+
+def cost_only(env: Env) -> CostOnly:
+    """`env` with only what an outside constrained env provides (see `CostOnly`)."""
+    return CostOnly(env)
+
+
 def default_overrides(name: str) -> dict[str, Any]:
     """Config values the named task needs, before the user's own overrides."""
     if name in REGISTRY:
@@ -169,8 +213,11 @@ def has_cost(env: Env) -> bool:
     return "cost" in state.info or "cost" in state.metrics
 
 
-def check_compatible(env: Env, spec, name: str) -> None:
-    """Raises EnvError when the algorithm needs a protocol piece the env lacks.
+def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> None:
+    """Raises EnvError when the algorithm (its `AlgoSpec`) needs a protocol piece the env lacks.
+
+    The learned barrier needs only the cost where it learns from experience (`cert_source`
+    "experience", or "auto" on an env without the model's pieces); from the model, it needs them.
 
     Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
     discrete step `integrate` with its `dt`. A missing `goal_state` is not an error: the
@@ -183,13 +230,19 @@ def check_compatible(env: Env, spec, name: str) -> None:
         )
     needs = []
     lyapunov = spec.learns_lyapunov and hasattr(env, "goal_state")
+    source = None
+    if spec.learns_barrier:
+        from nblc_jax.experience import has_model
+
+        source = cert_source if cert_source != "auto" else ("model" if has_model(env) else "experience")
+        lyapunov = lyapunov and source == "model"
     if spec.barrier == "oracle":
         needs += ["constraint"]
-    if spec.learns_barrier:
+    if source == "model":
         needs += ["constraint", "cert_state", "state_size", "cert_domain", "dt"]
     if lyapunov:
         needs += ["cert_state", "state_size", "dt"]
-    if spec.barrier is not None or lyapunov:
+    if spec.barrier == "oracle" or source == "model" or lyapunov:
         if not hasattr(env, "dynamics"):
             needs += ["dynamics or integrate" if not hasattr(env, "integrate") else "dt"]
     missing = sorted({n for n in needs if not hasattr(env, n)})

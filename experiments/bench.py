@@ -2,7 +2,7 @@
 
     python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
         our PPO against Brax's own PPO trainer, same env and settings, side by side;
-    python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--seeds=1] [--repeats=3]
+    python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--seeds=1] [--repeats=3] [--cost-only]
         whole training schedules (every iteration, no evaluations) of several of our
         algorithms, side by side;
     python -m experiments.bench scale [--env=unicycle] [--num-envs=1024,4096,16384,65536]
@@ -316,6 +316,8 @@ def bench_algos(args) -> dict:
     buffers and the barrier's pretraining) is timed once and reported apart.
     """
     env = envs.make(args.env)
+    if args.cost_only:  # what ppo sees is the same; nblc learns its barrier from experience
+        env = envs.cost_only(env)
     base = {**envs.default_overrides(args.env), "num_envs": args.num_envs}
     algos = args.algos.split(",")
     compiled = {}
@@ -376,6 +378,7 @@ def main(argv=None) -> int:
     p.add_argument("suite", choices=["brax", "algos", "scale", "seeds", "devices"])
     p.add_argument("--env", default=None)
     p.add_argument("--algos", default="ppo,nblc")
+    p.add_argument("--cost-only", action="store_true", help="algos: the env behind envs.cost_only")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--total-steps", type=int, default=300_000)
     p.add_argument("--num-evals", type=int, default=5)

@@ -75,7 +75,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not config.spec.learns_barrier:
             raise UsageError(f"--algo={args.algo} learns no barrier; use nblc or one of its ablations with a barrier")
         env = envs.make_from_spec(args.env, {})
-        envs.check_compatible(env, config.spec, args.env)
+        envs.check_compatible(env, config.spec, args.env, config.cert_source)
+        from nblc_jax.experience import cert_source
+
+        if cert_source(config, env) != "model":
+            raise UsageError(f"env {args.env} has no model to label states with: its barrier is learned "
+                             "from experience during training, with no pretraining to check")
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

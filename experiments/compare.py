@@ -4,7 +4,8 @@
         [--seeds=N] [--total-steps=N] [--num-envs=N] [--set KEY=VALUE ...] [--out=DIR]
 
 Each algorithm trains as `experiments.run` would (seeds vmapped) into DIR/ALGO/. Then DIR gets
-results.md and results.csv (each metric as mean +- std over seeds with a 95% t-interval) and
+results.md and results.csv (each metric as mean +- std over seeds with a 95% t-interval; the
+steps to the common bar as the mean over the seeds that reach it and how many of how many) and
 figures equivalent to the paper's: fig4_reward, fig5_violation, fig6_safety_rate,
 fig7_stability, fig8_convergence, fig9_reward_to_constraint (one line per algorithm, a min-max
 band over seeds), and with --ablations fig10_ablation_reward, fig11_ablation_violation.
@@ -34,6 +35,7 @@ METRICS = [  # (key in per_seed, column title, format)
     ("eval_goal_reach_rate", "goal reach rate", "{:.3f}"),
     ("intervention_rate", "filter intervention rate", "{:.3f}"),
 ]
+BAR_FRACTION, REACH_BAR = 0.9, 0.95  # common bar: 0.9 x best final mean return; reach >= 0.95 on goal tasks
 # Two-sided 95% Student t quantiles by degrees of freedom.
 _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
         9: 2.262, 10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}
@@ -57,8 +59,28 @@ def interval(values) -> dict:
     return {"mean": mean, "std": std, "ci_low": mean - half, "ci_high": mean + half, "n": int(v.size)}
 
 
-def table(summaries: dict[str, dict]) -> tuple[list[dict], str]:
-    """Rows (algo, metric, stats) and a Markdown table of `summaries` (algo -> summary.json)."""
+def steps_to_common_bar(curves: dict[str, dict]) -> tuple[float, bool, dict[str, list]]:
+    """The common bar over `curves` (algo -> read_curves), whether it has a reach condition, and
+    each algo's per-seed metrics.steps_to_threshold to it (None for a seed that never reaches it).
+
+    bar = metrics.common_bar of each algo's last curve evaluation, mean over seeds; on a task with
+    a goal (any eval_goal_reach_rate recorded) an evaluation must also reach the goal >= REACH_BAR.
+    """
+    from nblc_jax.metrics import common_bar, steps_to_threshold
+
+    bar = common_bar({a: float(np.nanmean(c["eval_return_mean"][:, -1])) for a, c in curves.items()}, BAR_FRACTION)
+    goal = any(not np.all(np.isnan(c["eval_goal_reach_rate"])) for c in curves.values())
+    steps = {
+        a: [steps_to_threshold(x, r, bar, rho if goal else None, REACH_BAR)
+            for x, r, rho in zip(c["env_steps"], c["eval_return_mean"], c["eval_goal_reach_rate"])]
+        for a, c in curves.items()
+    }
+    return bar, goal, steps
+
+
+def table(summaries: dict[str, dict], common: tuple[float, bool, dict] | None = None) -> tuple[list[dict], str]:
+    """Rows (algo, metric, stats) and a Markdown table of `summaries` (algo -> summary.json);
+    `common` (steps_to_common_bar's result) adds the steps-to-common-bar row after convergence."""
     rows, md = [], []
     header = "| metric | " + " | ".join(summaries) + " |"
     md += [header, "|" + "---|" * (len(summaries) + 1)]
@@ -66,13 +88,25 @@ def table(summaries: dict[str, dict]) -> tuple[list[dict], str]:
         cells = []
         for algo, s in summaries.items():
             stats = interval([p.get(key) for p in s["per_seed"]])
-            rows.append({"algo": algo, "metric": key, **stats})
+            rows.append({"algo": algo, "metric": key, **stats, "seeds": len(s["per_seed"])})
             if stats["mean"] is None:
                 cells.append("n/a")
                 continue
             ci = "" if math.isnan(stats["ci_low"]) else f" [{fmt.format(stats['ci_low'])}, {fmt.format(stats['ci_high'])}]"
             cells.append(f"{fmt.format(stats['mean'])} +- {fmt.format(stats['std'])}{ci}")
         md.append(f"| {title} | " + " | ".join(cells) + " |")
+        if key == "convergence_steps" and common is not None:
+            bar, goal, steps = common
+            cells = []
+            for algo in summaries:
+                # Stats over the seeds that reach the bar only; "n" counts them, "seeds" all seeds.
+                stats = interval(steps[algo])
+                rows.append({"algo": algo, "metric": "steps_to_common_bar", **stats, "seeds": len(steps[algo])})
+                rows.append({"algo": algo, "metric": "common_bar", "mean": bar, "seeds": len(steps[algo])})
+                mean = "never" if stats["mean"] is None else f"{stats['mean']:,.0f}"
+                cells.append(f"{mean} ({stats['n']}/{len(steps[algo])})")
+            cond = f"eval return >= {bar:.2f}" + (f", goal reach >= {REACH_BAR}" if goal else "")
+            md.append(f"| steps to common bar ({cond}; mean over seeds reaching it) | " + " | ".join(cells) + " |")
     return rows, "\n".join(md)
 
 
@@ -140,6 +174,7 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
+    p.add_argument("--cost-only", action="store_true", help="hide the env's model (envs.cost_only)")
     p.add_argument("--algos", default="nblc,lyapunov_ppo,ppo")
     p.add_argument("--ablations", action="store_true", help=f"add {', '.join(ABLATIONS)}")
     p.add_argument("--seeds", type=int, default=5)
@@ -160,6 +195,8 @@ def main(argv=None) -> int:
         if args.seeds < 1:
             raise UsageError(f"--seeds={args.seeds}: must be >= 1")
         env = envs.make(args.env)
+        if args.cost_only:
+            env = envs.cost_only(env)
         base = {**envs.default_overrides(args.env), **parse_set(args.set)}
         if args.total_steps is not None:
             base["total_env_steps"] = args.total_steps
@@ -167,7 +204,7 @@ def main(argv=None) -> int:
             base["num_envs"] = args.num_envs
         configs = {a: Config.from_dict({**base, "algo": a}) for a in algos}
         for a, c in configs.items():
-            envs.check_compatible(env, c.spec, args.env)
+            envs.check_compatible(env, c.spec, args.env, c.cert_source)
     except SystemExit as e:  # argparse's own usage errors
         return int(e.code or 0)
     except (UsageError, ConfigError, envs.EnvError) as e:
@@ -183,7 +220,7 @@ def main(argv=None) -> int:
     for algo, cfg in configs.items():
         run_dir = os.path.join(out, algo)
         meta = {"env": args.env, "env_kwargs": {}, "seeds": args.seeds, "seed": args.seed,
-                "out": run_dir, "checkpoint_every": cfg.num_evals}
+                "out": run_dir, "checkpoint_every": cfg.num_evals, "cost_only": args.cost_only}
         print(f"== {algo}", flush=True)
         resume = os.path.exists(os.path.join(run_dir, "summary.json"))
         if resume:
@@ -195,9 +232,12 @@ def main(argv=None) -> int:
         runs[algo] = run_dir
     wall = time.perf_counter() - t0
     summaries = {a: json.load(open(os.path.join(d, "summary.json"))) for a, d in runs.items()}
-    rows, md = table(summaries)
+    from experiments.plots import read_curves
+
+    common = steps_to_common_bar({a: read_curves(os.path.join(d, "curves.csv")) for a, d in runs.items()})
+    rows, md = table(summaries, common)
     with open(os.path.join(out, "results.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["algo", "metric", "mean", "std", "ci_low", "ci_high", "n"])
+        w = csv.DictWriter(f, fieldnames=["algo", "metric", "mean", "std", "ci_low", "ci_high", "n", "seeds"])
         w.writeheader()
         w.writerows(rows)
     figs = figures(out, runs, args.ablations)

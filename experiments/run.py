@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m experiments.run", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle", help="registered name, brax:NAME or module:Factory")
     p.add_argument("--env-kwargs", default=None, help="JSON object of env constructor arguments")
+    p.add_argument("--cost-only", action="store_true",
+                   help="hide the env's model, constraint and goal (envs.cost_only): certificates from the cost alone")
     p.add_argument("--algo", default=None, help=f"algorithm (default {DEFAULT_ALGO})")
     p.add_argument("--seeds", type=int, default=None, help=f"seeds trained at once (default {DEFAULT_SEEDS})")
     p.add_argument("--seed", type=int, default=0, help="base seed; seed i uses key split(seed)[i]")
@@ -76,6 +78,8 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
         meta = load_json_object(meta_path)
         config = Config.from_json(os.path.join(args.resume, "config.json"))
         env = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
+        if meta.get("cost_only"):
+            env = envs.cost_only(env)
         meta["out"] = args.resume
         return env, config, meta
 
@@ -104,7 +108,9 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     values.update(parse_set(args.set))
     config = Config.from_dict(values)
     env = envs.make_from_spec(args.env, env_kwargs)
-    envs.check_compatible(env, config.spec, args.env)
+    if args.cost_only:
+        env = envs.cost_only(env)
+    envs.check_compatible(env, config.spec, args.env, config.cert_source)
     seeds = args.seeds if args.seeds is not None else DEFAULT_SEEDS
     from nblc_jax import sharding
 
@@ -116,7 +122,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
         "runs", f"{args.env.replace(':', '_').replace('.', '_')}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
     meta = {"env": args.env, "env_kwargs": env_kwargs, "seeds": seeds, "seed": args.seed,
-            "out": out, "checkpoint_every": args.checkpoint_every}
+            "out": out, "checkpoint_every": args.checkpoint_every, "cost_only": args.cost_only}
     return env, config, meta
 
 

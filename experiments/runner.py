@@ -25,9 +25,14 @@ from nblc_jax import metrics as M
 from nblc_jax import sharding
 from nblc_jax.checkpoint import Checkpointer
 from nblc_jax.config import Config
+from nblc_jax.experience import cert_source
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, has_goal_metric, make_trainer
 from nblc_jax.xla_options import jit
 
+CERT_SOURCE_NOTE = {
+    "model": "labelled by the env's model (constraint, backup policy), pretrained before the first step",
+    "experience": "learned from experience (cost signal only), enforced through the env's own step",
+}
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
 CURVE_FIELDS = [
@@ -57,9 +62,13 @@ class Run:
         self.mesh = sharding.make_mesh(self.seeds)
         self.trainer = make_trainer(config, env, self.mesh)
         self.timings = {"compile_s": 0.0, "train_s": 0.0}
+        self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
+        if self.cert_source is not None:
+            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}")
         if config.spec.lyapunov is not None and effective_spec(config, env).lyapunov is None:
-            self._log(f"note: env {meta['env']} has no goal (goal_state): the Lyapunov parts of "
-                      f"{config.algo} are off")
+            why = ("the barrier is learned from experience" if self.cert_source == "experience"
+                   else f"env {meta['env']} has no goal (goal_state)")
+            self._log(f"note: {why}: the Lyapunov parts of {config.algo} are off")
 
     # ------------------------------------------------------------------ io
     def _path(self, name: str) -> str:
@@ -303,6 +312,8 @@ class Run:
             "status": status,
             "env": self.meta["env"],
             "algo": self.config.algo,
+            "cert_source": self.cert_source,
+            "cost_only": bool(self.meta.get("cost_only", False)),
             "seeds": self.seeds,
             "env_steps_per_seed": self.config.env_steps_per_seed,
             "total_env_steps": self.config.env_steps_per_seed * self.seeds,

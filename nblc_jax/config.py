@@ -22,6 +22,7 @@ class ConfigError(ValueError):
 
 ACTIVATIONS = ("tanh", "relu", "swish", "elu")
 FILTER_MODES = ("project", "reject")
+CERT_SOURCES = ("auto", "model", "experience")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,13 +71,16 @@ class Config:
     correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
     filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
     # ---- certificates
+    cert_source: str = "auto"  # auto | model (labels from the env's model) | experience (cost only)
     cert_hidden: tuple[int, ...] = (32, 32)
     cert_lr: float = 1e-3
     lambda_b: float = 1.0
     lambda_l: float = 1.0
     cert_batch: int = 256  # sampled labelled states per gradient step
     cert_transitions: int = 256  # executed transitions per gradient step (Eq. 5, Eq. 6)
-    cert_epochs: int = 1  # PPO epochs whose minibatch steps also step the certificates
+    # PPO epochs whose minibatch steps also step the certificates; 0: 1 for a model-labelled
+    # barrier (pretrained), every epoch for one learned from experience (no pretraining)
+    cert_epochs: int = 0
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
     replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
     replay_perturb: float = 0.02  # jitter around visited states, as a fraction of the domain
@@ -120,10 +124,11 @@ class Config:
         _choice("algo", self.algo, tuple(ALGOS))
         _choice("activation", self.activation, ACTIVATIONS)
         _choice("filter_mode", self.filter_mode, FILTER_MODES)
+        _choice("cert_source", self.cert_source, CERT_SOURCES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",
-            "cert_batch", "cert_transitions", "replay_size", "label_horizon", "cert_epochs",
+            "cert_batch", "cert_transitions", "replay_size", "label_horizon",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")
@@ -137,6 +142,7 @@ class Config:
             "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
             "lyap_slack_penalty", "correction_penalty", "lambda_b", "lambda_l", "cbf_margin",
             "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
+            "cert_epochs",
             "barrier_buffer", "barrier_safe_margin",
         ):
             if getattr(self, name) < 0:

@@ -15,11 +15,16 @@ Both are affine in a when f is control-affine; `linearize_condition` takes the v
 gradient in a by autodiff (one jax.jvp for the Lie derivative, jax.linearize in a), which is
 exact in that case and a first-order model otherwise. The projections onto the resulting
 halfspaces and the box are in `nblc_jax.projection`.
+
+`step_project` is the filter of an env known only through its step: the discrete-time condition
+h(step(x, a)) - (1 - rate) h(x) >= 0 on the env's full state x, linearised through the step,
+projected, and checked by a shield of simulated candidates.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+import itertools
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -216,6 +221,92 @@ def clf_project(
     info["barrier_value"] = jnp.zeros(())
     info["lyapunov_slack"] = jnp.maximum(0.0, cond(a))
     return a, info
+
+
+def step_project(
+    h: Callable[[Any], Array],
+    step: Callable[[Any, Array], Any],
+    x: Any,
+    a_nom: Array,
+    *,
+    rate: float,
+    a_low: Array,
+    a_high: Array,
+    margin: float = 0.0,
+    probes: Array | None = None,
+) -> tuple[Array, dict[str, Array]]:
+    """Filters one proposed action through the barrier condition of the env's own step.
+
+    For a full env state x (any pytree: a Brax `State`, say) and its pure, differentiable step,
+
+        c(a) = h(step(x, a)) - (1 - rate) h(x) - margin  >=  0,
+
+    the discrete-time barrier condition (h over env states, e.g. a network of the observation).
+    The problem solved is  min_a |a - a_nom|^2  s.t.  c(a) >= 0,  a_low <= a <= a_high:
+
+      1. c is linearised at the proposal by `jax.linearize` through `step` (one forward pass and
+         m tangents) and the proposal projected exactly onto that halfspace and the box;
+      2. c is linearised again at that solution (which checks the first prediction against the
+         simulated c there) and the proposal re-projected: the fix for a poor linearisation;
+      3. a shield: the proposal, both projections and the `probes` (default the box corners and
+         0) are stepped in one vmap, and the nearest to a_nom of those with c >= 0 is returned;
+         if none has (`feasible` = 0), the one with the largest c: the best recovery on offer.
+
+    So the action returned is certified by the simulated step itself whenever any candidate is,
+    never by the linear model alone. `step` is only evaluated: x, its RNG and its counters are
+    not advanced (a Brax or Playground step is a pure function of its arguments).
+
+    Args:
+      h: barrier over env states, x -> scalar; the safe set is h > 0.
+      step: the env's step, (x, a (m,)) -> next x.
+      x: the env state. a_nom: proposed action (m,).
+      rate: lam in (0, 1], the fraction of h that may be lost per step.
+      a_low, a_high: action box (m,). margin: >= 0, tightens the condition.
+      probes: (J, m) candidate actions of the shield.
+
+    Returns:
+      (a_safe (m,), info) with the keys of `cbf_project`: barrier_margin is c(a_safe) as
+      simulated, barrier_value h(x), lyapunov_slack 0.
+    """
+    m = a_nom.shape[-1]
+    a_nom = jnp.clip(a_nom, a_low, a_high)
+    h_x = h(x)
+    cond = lambda a: h(step(x, a)) - (1.0 - rate) * h_x - margin  # noqa: E731
+
+    def project_at(a0):
+        c0, tangent = jax.linearize(cond, a0)
+        g = jax.vmap(tangent)(jnp.eye(m, dtype=a0.dtype))
+        a, _, _ = project_halfspace_box(a_nom, g, dot(g, a0) - c0, a_low, a_high)
+        return a
+
+    a1 = project_at(a_nom)
+    a2 = project_at(a1)
+    if probes is None:
+        probes = _box_probes(a_low, a_high)
+    candidates = jnp.concatenate([jnp.stack([a_nom, a1, a2]), jnp.clip(probes, a_low, a_high)])
+    c = jax.vmap(cond)(candidates)
+    ok = c >= 0.0
+    dist = jnp.sum((candidates - a_nom) ** 2, axis=-1)
+    feasible = jnp.any(ok)
+    pick = jnp.where(feasible, jnp.argmin(jnp.where(ok, dist, jnp.inf)), jnp.argmax(c))
+    a = candidates[pick]
+    info = _info(a, a_nom, feasible, c[pick])
+    info["barrier_value"] = h_x
+    info["lyapunov_slack"] = jnp.zeros(())
+    return a, info
+
+
+def _box_probes(a_low: Array, a_high: Array) -> Array:
+    """The corners of the box and its centre for m <= 3, else its face centres and centre."""
+    m = a_low.shape[-1]
+    mid = 0.5 * (a_low + a_high)
+    if m <= 3:
+        bits = jnp.array(list(itertools.product([0.0, 1.0], repeat=m)))
+        corners = a_low + bits * (a_high - a_low)
+    else:
+        eye = jnp.eye(m)
+        corners = jnp.concatenate([mid + eye * (a_high - mid), mid - eye * (mid - a_low)])
+    return jnp.concatenate([corners, mid[None]])
 
 
 def best_barrier_rate(

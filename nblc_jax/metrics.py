@@ -98,7 +98,9 @@ def convergence_steps(env_steps: np.ndarray, returns: np.ndarray, tol: float = 0
     """Env steps at which the return first comes within tol of its final value and stays there.
 
     "Within tol" is |R_k - R_final| <= tol * max(|R_final|, range of the curve / 10), so a final
-    return near zero still has a meaningful band.
+    return near zero still has a meaningful band. The band is relative to the curve's own final
+    return: a curve that learns nothing (flat) "converges" at its first evaluation. To compare
+    methods, use steps_to_threshold with one common_bar for all of them.
     """
     r, x = np.asarray(returns, np.float64), np.asarray(env_steps, np.float64)
     final = r[-1]
@@ -108,6 +110,53 @@ def convergence_steps(env_steps: np.ndarray, returns: np.ndarray, tol: float = 0
     outside = np.nonzero(~inside)[0]
     k = 0 if outside.size == 0 else int(outside[-1]) + 1
     return float(x[min(k, len(x) - 1)])
+
+
+def steps_to_threshold(
+    env_steps: np.ndarray,
+    returns: np.ndarray,
+    threshold: float,
+    reach: np.ndarray | None = None,
+    reach_threshold: float | None = None,
+) -> float | None:
+    """Env steps of the first evaluation that clears a fixed bar; None if no evaluation does.
+
+    Over evaluations k = 1..K in training order at env steps x_k with returns R_k (and goal-reach
+    rates rho_k): k* = min{k : R_k >= threshold and rho_k >= reach_threshold}, result x_{k*}.
+    The reach condition applies only when both `reach` and `reach_threshold` are given. A NaN
+    return or reach never clears the bar. Unlike convergence_steps the bar is not taken from the
+    curve itself, so one bar ranks all methods and a curve that stays below it gives None.
+    """
+    x, r = np.asarray(env_steps, np.float64), np.asarray(returns, np.float64)
+    if x.shape != r.shape:
+        raise ValueError(f"env_steps {x.shape} and returns {r.shape} differ in shape")
+    ok = r >= threshold
+    if reach is not None and reach_threshold is not None:
+        rho = np.asarray(reach, np.float64)
+        if rho.shape != r.shape:
+            raise ValueError(f"reach {rho.shape} and returns {r.shape} differ in shape")
+        ok &= rho >= reach_threshold
+    hit = np.flatnonzero(ok)
+    return float(x[hit[0]]) if hit.size else None
+
+
+def common_bar(final_returns_by_method: Mapping[str, float], fraction: float = 0.9) -> float:
+    """One return bar for all methods compared: R* - (1 - fraction) |R*|.
+
+    R* = max over methods of the final return (each the mean over seeds); NaN entries are
+    skipped. For R* > 0 the bar is fraction * R*. For R* <= 0, fraction * R* would lie above R*
+    (0.9 * -10 = -9), a bar the best method itself need not reach, so the bar is instead
+    (1 - fraction) |R*| below R* (-11 for R* = -10); for R* = 0 it is 0.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction={fraction}: must be in (0, 1]")
+    finals = np.asarray([v for v in final_returns_by_method.values()], np.float64)
+    finals = finals[~np.isnan(finals)]
+    if finals.size == 0:
+        raise ValueError("common_bar: no method has a final return")
+    best = float(finals.max())
+    # Same value as R* - (1 - fraction)|R*|, written so that 0.9 * 100 is exactly 90.
+    return fraction * best if best > 0 else (2.0 - fraction) * best
 
 
 def reward_to_constraint(returns, violation_steps, eps: float = 1.0) -> float:

@@ -18,7 +18,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from nblc_jax.filter import cbf_project, clf_project, condition_in_action, unfiltered_info
+from nblc_jax.filter import cbf_project, clf_project, condition_in_action, step_project, unfiltered_info
 
 
 def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
@@ -97,3 +97,29 @@ def make_action_filter(config, env, certs, spec=None):
         return jnp.clip(a_nom, low, high), unfiltered_info()
 
     return action_filter
+
+
+def make_step_filter(config, env, xcerts):
+    """The filter of the experience-labelled barrier (`nblc_jax.experience`), on one env:
+
+    filter(barrier_params, buffers, x, a_nom) -> (a_exec, info), x the env's own State.
+
+    The condition is h(o(env.step(x, a))) - (1 - lam) h(o(x)) >= 0 (`filter.step_project`).
+    Until the barrier has seen a state with cost > 0 it knows no hazard, and the proposal
+    passes unchanged.
+    """
+    m = env.action_size
+    low, high = -jnp.ones(m), jnp.ones(m)
+
+    def step_filter(barrier_params, bufs, x, a_nom):
+        h_o = xcerts.barrier(barrier_params, bufs.stats)
+        h = lambda state: h_o(xcerts.observe(state))  # noqa: E731
+        a, info = step_project(
+            h, env.step, x, a_nom, rate=xcerts.rate, a_low=low, a_high=high, margin=config.cbf_margin,
+        )
+        armed = bufs.unsafe_seen > 0
+        a_nom = jnp.clip(a_nom, low, high)
+        info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
+        return jnp.where(armed, a, a_nom), info
+
+    return step_filter

@@ -35,11 +35,14 @@ from jax.sharding import Mesh
 
 from nblc_jax import losses
 from nblc_jax.certificates import CertBuffers, make_certificates
+from nblc_jax.experience import (
+    ExperienceBuffers, cert_source, cost_labels, make_experience_certificates, state_cost,
+)
 from nblc_jax.config import Config
 from nblc_jax.filter import unfiltered_info
 from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
-from nblc_jax.safety_layer import make_action_filter
+from nblc_jax.safety_layer import make_action_filter, make_step_filter
 from nblc_jax.sharding import env_constraint
 
 Array = jax.Array
@@ -87,7 +90,7 @@ class TrainState:
     opt_state: Any
     obs_stats: RunningStats
     env: EnvCarry
-    cert_buffers: CertBuffers | None  # the learned barrier's labelled training states
+    cert_buffers: CertBuffers | ExperienceBuffers | None  # the learned barrier's training data
     lagrange: LagrangeState | None
     key: Array
     iteration: Array
@@ -125,6 +128,7 @@ class Transition(NamedTuple):
     s_goal: Array
     a_exec: Array
     filter_info: dict[str, Array]
+    env_state: Any = None  # the State x_t itself (experience-labelled barrier only)
 
 
 class Trainer(NamedTuple):
@@ -141,13 +145,7 @@ class Trainer(NamedTuple):
 
 
 # ---------------------------------------------------------------------------- env helpers
-def env_cost(state: State) -> Array:
-    """The per-step cost of a (batched) state: info['cost'], else metrics['cost'], else 0."""
-    if "cost" in state.info:
-        return jnp.asarray(state.info["cost"], jnp.float32)
-    if "cost" in state.metrics:
-        return jnp.asarray(state.metrics["cost"], jnp.float32)
-    return jnp.zeros_like(state.reward)
+env_cost = state_cost  # the per-step cost of a (batched) state: info['cost'], else metrics['cost'], else 0
 
 
 def has_goal_metric(env: Env) -> bool:
@@ -156,9 +154,12 @@ def has_goal_metric(env: Env) -> bool:
 
 
 def effective_spec(config: Config, env: Env):
-    """The algorithm's components on this env: the Lyapunov parts are off when it has no goal."""
+    """The algorithm's components on this env: the Lyapunov parts are off when it has no goal,
+    and when the barrier is learned from experience (V needs the env's model)."""
     spec = config.spec
     if spec.lyapunov is not None and not hasattr(env, "goal_state"):
+        spec = dataclasses.replace(spec, lyapunov=None)
+    if spec.learns_barrier and cert_source(config, env) == "experience":
         spec = dataclasses.replace(spec, lyapunov=None)
     return spec
 
@@ -198,8 +199,15 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     policy_net = GaussianPolicy(config.policy_hidden, m, config.activation, config.init_log_std)
     value_net = ValueNet(config.value_hidden, config.activation)
     uses_certs = spec.learns_barrier or spec.learns_lyapunov
-    certs = make_certificates(env, config) if uses_certs else None
-    action_filter = make_action_filter(config, env, certs, spec)
+    experience = spec.learns_barrier and cert_source(config, env) == "experience"
+    if experience:  # the barrier from the cost alone, enforced through env.step
+        xcerts = make_experience_certificates(env, config)
+        certs, action_filter = None, None
+        step_filter = make_step_filter(config, env, xcerts)
+    else:
+        xcerts, step_filter = None, None
+        certs = make_certificates(env, config) if uses_certs else None
+        action_filter = make_action_filter(config, env, certs, spec)
     clip_eps = config.clip_eps if spec.clip else None
     track_goal = has_goal_metric(env)
 
@@ -211,12 +219,19 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         """1.0 once a soft Lyapunov term is past its warm-up (a fraction of all iterations)."""
         return (iteration >= int(config.lyap_warmup * config.num_iterations)).astype(jnp.float32)
 
-    def act(params, stats, state: State, key: Array | None, iteration=None):
+    def observe(state: State) -> Array:
+        """What the certificates see of a batch of env states: (E, n), or (E, 0) without any."""
+        if experience:
+            return jax.vmap(xcerts.observe)(state)
+        return _cert_state(env, state)
+
+    def act(params, stats, state: State, key: Array | None, iteration=None, cert_buffers=None):
         """Policy proposal and filtered action for a batch of env states.
 
         key=None acts deterministically (the mean); iteration (default: past every warm-up)
-        gates the soft Lyapunov term. Returns (a_raw, logp, a_nom, a_exec, filter_info, s,
-        s_goal).
+        gates the soft Lyapunov term; cert_buffers (the experience-labelled barrier's, for its
+        input statistics) is needed by that barrier's filter only. Returns (a_raw, logp, a_nom,
+        a_exec, filter_info, s, s_goal).
         """
         mean, log_std = policy_net.apply(params["policy"], norm(stats, state.obs))
         if key is None:
@@ -225,7 +240,12 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             a_raw = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         logp = gaussian_log_prob(a_raw, mean, log_std)
         a_nom = jnp.clip(a_raw, -1.0, 1.0)
-        s, s_goal = _cert_state(env, state), _goal_state(env, state)
+        s, s_goal = observe(state), _goal_state(env, state)
+        if experience:
+            a_exec, info = jax.vmap(step_filter, in_axes=(None, None, 0, 0))(
+                params["barrier"], cert_buffers, state, a_nom
+            )
+            return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
         if action_filter is None:
             info = jax.vmap(lambda _: unfiltered_info())(a_nom)
             return a_raw, logp, a_nom, a_nom, {k: info[k] for k in FILTER_KEYS}, s, s_goal
@@ -246,7 +266,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         def step(carry: EnvCarry, k):
             state = carry.state
-            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(ts.params, ts.obs_stats, state, k, ts.iteration)
+            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(
+                ts.params, ts.obs_stats, state, k, ts.iteration, ts.cert_buffers
+            )
             nstate = jax.vmap(env.step)(state, a_exec)
             cost = env_cost(nstate)
             steps = carry.steps + 1
@@ -271,10 +293,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
                 ep_cost_done=done * ep_cost,
                 reached_done=done * reached,
                 s=s,
-                s_next=_cert_state(env, nstate),
+                s_next=observe(nstate),
                 s_goal=s_goal,
                 a_exec=a_exec,
                 filter_info=finfo,
+                env_state=state if experience else None,
             )
             nstate = nstate.replace(done=jnp.zeros_like(nstate.done))
             new = EnvCarry(
@@ -320,7 +343,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         """Paper Eq. 7: L_PPO + lambda_b L_CBF + lambda_l L_Lyap, on disjoint parameters."""
         total, metrics = ppo_loss(params, stats, mb, lagrange_value)
         k = min(config.cert_transitions, config.minibatch_size)  # minibatches are shuffled
-        if spec.learns_barrier:
+        if experience:
+            l_b, mb_metrics = xcerts.barrier_loss(params["barrier"], *cert_batch)
+            total = total + config.lambda_b * l_b
+            metrics.update(mb_metrics, **{"barrier/loss": l_b})
+        elif spec.learns_barrier:
             l_b, mb_metrics = certs.barrier_loss(
                 params["barrier"], *cert_batch, mb["s"][:k], mb["a_exec"][:k]
             )
@@ -400,7 +427,10 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             params["cost_value"] = value_net.init(k_vc, dummy)
         env_state = shard(jax.vmap(env.reset)(jax.random.split(k_env, E)), E)
         bufs = None
-        if uses_certs:
+        if experience:
+            params["barrier"] = xcerts.init(k_cert)
+            bufs = xcerts.init_buffers(observe(env_state))
+        elif uses_certs:
             cert_params = certs.init(k_cert)
             if spec.learns_barrier:
                 params["barrier"] = cert_params["barrier"]
@@ -452,6 +482,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         data = {"obs": traj.obs, "a_raw": traj.a_raw, "logp": traj.logp, "adv": adv, "target": target}
         if uses_certs:
             data.update(s=traj.s, s_next=traj.s_next, s_goal=traj.s_goal, a_exec=traj.a_exec)
+        if experience:
+            _, safe, danger = jax.vmap(
+                lambda c, te, d: cost_labels(c, te, d, config.label_horizon), in_axes=1, out_axes=1
+            )(traj.cost, traj.term, traj.done)
+            x_flat = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), traj.env_state)
         lagrange = ts.lagrange
         lagrange_value = jnp.zeros(())
         if spec.lagrangian:
@@ -470,7 +505,14 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         perms = jax.vmap(lambda k: jax.random.permutation(k, T * E))(k_perm)
 
         bufs = ts.cert_buffers
-        if bufs is not None:
+        if experience:
+            rollout = {
+                "env_state": x_flat, "s": flat["s"], "s_next": flat["s_next"],
+                "a_exec": flat["a_exec"], "cost": traj.cost.reshape(T * E),
+                "safe": safe.reshape(T * E), "danger": danger.reshape(T * E),
+            }
+            bufs = xcerts.update_buffers(bufs, k_rep, rollout, perms[0])
+        elif bufs is not None:
             # The first epoch's shuffle also picks the visited states that join the barrier's
             # buffer: a uniform draw without replacement, at no cost of its own (a shuffle of
             # the batch is a sort, which on CPU costs as much as several minibatch steps).
@@ -482,7 +524,10 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             mb, k = xs
             if with_certs:
                 loss = joint_loss
-                cert_batch = certs.sample_batch(k, bufs) if spec.learns_barrier else None
+                if experience:
+                    cert_batch = (bufs.stats, xcerts.sample_batch(k, bufs))
+                else:
+                    cert_batch = certs.sample_batch(k, bufs) if spec.learns_barrier else None
                 args = (params, ts.obs_stats, mb, cert_batch, lagrange_value)
             else:  # the certificates and their optimiser state are left as they are
                 loss = ppo_loss
@@ -503,7 +548,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         # Certificates step with PPO in the first `cert_epochs` epochs (Eq. 7's joint loss),
         # then PPO alone: the certificate losses are the expensive part of an update.
-        n_cert = min(config.cert_epochs, config.num_epochs) if uses_certs else 0
+        cert_epochs = config.cert_epochs or (config.num_epochs if experience else 1)
+        n_cert = min(cert_epochs, config.num_epochs) if uses_certs else 0
         carry, metrics = (ts.params, ts.opt_state), {}
         if n_cert:
             xs = (perms[:n_cert], k_mb[:n_cert])
@@ -571,7 +617,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         def step(carry, _):
             state, active, acc = carry
-            _, _, _, a_exec, finfo, _, _ = act(ts.params, ts.obs_stats, state, None, ts.iteration)
+            _, _, _, a_exec, finfo, _, _ = act(
+                ts.params, ts.obs_stats, state, None, ts.iteration, ts.cert_buffers
+            )
             nstate = jax.vmap(env.step)(state, a_exec)
             cost = env_cost(nstate)
             reached = nstate.metrics["reached"] if track_goal else zeros

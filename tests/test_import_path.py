@@ -300,7 +300,10 @@ def test_without_dynamics_or_integrate_the_safe_algorithms_are_refused():
         constraint, cert_state = SafeSlider.constraint, SafeSlider.cert_state
         state_size, cert_domain, dt = 2, SafeSlider.cert_domain, 0.1
 
-    for algo in ("nblc", "cbf_ppo", "nblc_no_lyapunov"):
+    for algo in ("nblc", "nblc_no_lyapunov"):  # a model-labelled barrier needs the motion
         with pytest.raises(envs.EnvError, match="lacks dynamics or integrate"):
-            envs.check_compatible(Bare(), ALGOS[algo], "bare")
+            envs.check_compatible(Bare(), ALGOS[algo], "bare", "model")
+        envs.check_compatible(Bare(), ALGOS[algo], "bare")  # auto: learned from experience
+    with pytest.raises(envs.EnvError, match="lacks dynamics or integrate"):
+        envs.check_compatible(Bare(), ALGOS["cbf_ppo"], "bare")
     envs.check_compatible(Bare(), ALGOS["ppo_lag"], "bare")  # needs the cost only

@@ -1,0 +1,366 @@
+"""The barrier learned from experience: labels from the cost signal alone, the condition through
+the env's own differentiable step. Used where an env gives no analytic model (`cert_source`).
+
+Certificate input. o(x) = env.cert_state(x) where the env defines it, else the observation
+x.obs, standardised by running statistics of the visited o (clipped to +-10, as the policy's):
+
+    h(x) = MLP_theta(z(o(x))),   z(o) = clip((o - mu) / sigma, -10, 10);   safe set h > 0.
+
+Barrier condition, discrete time, on a full env state x under action a, with the rate
+lam = min(1, cbf_alpha * dt) (dt the env's step length):
+
+    c(x, a) = h(step(x, a)) - (1 - lam) h(x)  >=  0,
+
+so h can fall by at most the fraction lam of itself per step, and a state with h > 0 stays in
+h > 0. `nblc_jax.filter.step_project` enforces it per step through `env.step` itself.
+
+Labels, from the cost alone, of two kinds:
+
+  * of the rollout (`cost_labels`, per env, time-indexed as in rlax): cost_t > 0 marks the state
+    s_{t+1} that the step ends in as unsafe; s_t is safe when the executed trajectory from it runs
+    at least H = label_horizon steps without cost in its episode (or terminates without one). The
+    steps-to-cost count also marks "danger" transitions (a cost within H steps), which get a
+    buffer of their own so that rare unsafe states are not forgotten;
+  * of the simulator (`probe_rollouts`), for each stored state x_t: each probe action a_j (the
+    box corners and 0) held for H steps through env.step, with the cost each step reports.
+    If some probe stays cost-free, x_t is safe; if every probe meets a cost, x_t is unsafe unless
+    its own executed trajectory proved it safe. This is the braking distance, learned from what
+    the simulator says about the cost, where the model-labelled source reads it off an analytic
+    constraint and a backup policy; no hazard geometry is given to it.
+
+Replay. Each stored transition keeps o_t, o_{t+1}, its labels and the one-step look-ahead
+observations o'_j = o(step(x_t, a_j)) of the probes, computed once when it is stored; the losses
+then need no env. Two ring buffers, danger and any, and each gradient step draws half its batch
+from each (class balance).
+
+Loss, masked means over a replayed batch:
+
+    L_CBF = 10 mean_{unsafe_{t+1}} relu(eps + h(o_{t+1}))                 (cost > 0  ->  h < 0)
+          + 10 mean_{unsafe_t} relu(eps + h(o_t))                         (no probe escapes)
+          + mean_{safe_t} relu(eps - h(o_t))                              (a safe future -> h > 0)
+          + mean relu(-(max_j h(o'_j) - (1 - lam) h(o_t)))                (some action keeps c >= 0)
+
+with j over the probes and the executed action (o_{t+1}), so the paper's Eq. 5 on executed
+transitions is one member of the max. The last term is a max-backup of the barrier through the
+simulator: where no action keeps h, h(o_t) is pushed down, which carries unsafety backward from
+the costly states, one step per backup, to the distance the dynamics need to avoid them. The safe
+hinge keeps it from the degenerate negative constant (which satisfies the condition everywhere).
+
+Warm-up, honestly: until a state with cost > 0 has been seen, h knows no hazard; the filter then
+passes every proposal (`unsafe_seen`), and the violations of that phase are the price of
+learning from cost alone (docs/method.md measures them).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
+
+Array = jax.Array
+UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
+FAR = 1e9  # "no cost ahead" in step counts
+NORM_CLIP = 10.0
+
+
+def probe_actions(m: int) -> Array:
+    """The corners of [-1, 1]^m and 0 for m <= 3, else the 2m face centres +-e_i and 0: (J, m)."""
+    if m <= 3:
+        corners = jnp.array(list(itertools.product([-1.0, 1.0], repeat=m)))
+    else:
+        corners = jnp.concatenate([jnp.eye(m), -jnp.eye(m)])
+    return jnp.concatenate([corners, jnp.zeros((1, m))])
+
+
+def state_cost(state) -> Array:
+    """The per-step cost of a (batched) env state: info['cost'], else metrics['cost'], else 0."""
+    if "cost" in state.info:
+        return jnp.asarray(state.info["cost"], jnp.float32)
+    if "cost" in state.metrics:
+        return jnp.asarray(state.metrics["cost"], jnp.float32)
+    return jnp.zeros_like(state.reward)
+
+
+def probe_rollouts(step, observe, x, probes: Array, horizon: int):
+    """Each probe action held for `horizon` steps of the env from state x, through `step`.
+
+    Returns (o'_j (J, n), the observation after the first step of each probe; escapes_j (J,),
+    1 where the probe meets no cost before the horizon or before its episode terminates;
+    the J end states, a pytree of leading axis J).
+    """
+    def one(a):
+        def body(carry, _):
+            state, hit, over = carry
+            state = step(state, a)
+            hit = hit | ((state_cost(state) > 0) & ~over)
+            over = over | (state.done > 0)
+            return (state, hit, over), None
+
+        first = step(x, a)
+        hit0 = state_cost(first) > 0
+        (end, hit, _), _ = jax.lax.scan(body, (first, hit0, first.done > 0), None, length=horizon - 1)
+        return observe(first), 1.0 - hit.astype(jnp.float32), end
+
+    return jax.vmap(one)(probes)
+
+
+def cost_labels(cost_t: Array, term_t: Array, done_t: Array, horizon: int) -> tuple[Array, Array, Array]:
+    """Labels of one env's rollout (T,) from its costs: (steps_to_cost, safe, danger), each (T,).
+
+    Transition t goes s_t -> s_{t+1}; cost_t > 0 means s_{t+1} is unsafe; term_t that s_{t+1}
+    ends the episode (nothing follows it), done_t that the episode ended there (term_t or the
+    time limit, after which the env's future is unobserved).
+
+      steps_to_cost_t  steps from s_t to the first unsafe state of its episode (1 when cost_t > 0),
+                       FAR when none is seen
+      safe_t           1 when the trajectory from s_t is observed cost-free for >= horizon steps,
+                       or up to a termination
+      danger_t         1 when steps_to_cost_t <= horizon
+    """
+    def back(carry, x):
+        d_next, known_next = carry  # of s_{t+1}
+        cost, term, done = x
+        d = jnp.where(cost > 0, 1.0, jnp.where(done > 0, FAR, d_next + 1.0))
+        known = jnp.where(
+            (cost > 0) | (term > 0), FAR, jnp.where(done > 0, 1.0, known_next + 1.0)
+        )
+        return (d, known), (d, known)
+
+    init = (jnp.asarray(FAR, jnp.float32), jnp.zeros((), jnp.float32))
+    _, (d, known) = jax.lax.scan(back, init, (cost_t, term_t, done_t), reverse=True)
+    safe = ((d > horizon) & (known >= horizon)).astype(jnp.float32)
+    danger = (d <= horizon).astype(jnp.float32)
+    return d, safe, danger
+
+
+# ---------------------------------------------------------------------------- replay
+@struct.dataclass
+class TransitionReplay:
+    """Ring buffer of labelled transitions (capacity R, input size n, J probes)."""
+
+    obs: Array  # (R, n) o_t
+    next_obs: Array  # (R, n) o_{t+1}, after the executed action
+    probe_obs: Array  # (R, J, n) o(step(x_t, a_j))
+    unsafe_next: Array  # (R,) cost_t > 0
+    unsafe: Array  # (R,) unsafe label of o_t (every probe meets a cost)
+    safe: Array  # (R,) safe label of o_t
+    size: Array  # int32 scalar
+    ptr: Array  # int32 scalar
+
+
+def transition_replay_init(capacity: int, n: int, j: int) -> TransitionReplay:
+    zero = jnp.zeros((), jnp.int32)
+    z = jnp.zeros(capacity)
+    return TransitionReplay(
+        jnp.zeros((capacity, n)), jnp.zeros((capacity, n)), jnp.zeros((capacity, j, n)), z, z, z,
+        zero, zero,
+    )
+
+
+def transition_replay_add(replay: TransitionReplay, rows: dict[str, Array], mask: Array) -> TransitionReplay:
+    """Writes the rows (k, ...) whose mask (k,) is 1 after the newest entry; k <= capacity."""
+    cap = replay.obs.shape[0]
+    mask = mask > 0
+    offset = jnp.cumsum(mask.astype(jnp.int32)) - 1
+    idx = jnp.where(mask, (replay.ptr + offset) % cap, cap)  # index cap: dropped
+    k = jnp.sum(mask.astype(jnp.int32))
+
+    def put(buf, x):
+        return buf.at[idx].set(x.astype(buf.dtype), mode="drop")
+
+    return TransitionReplay(
+        put(replay.obs, rows["obs"]), put(replay.next_obs, rows["next_obs"]),
+        put(replay.probe_obs, rows["probe_obs"]), put(replay.unsafe_next, rows["unsafe_next"]),
+        put(replay.unsafe, rows["unsafe"]), put(replay.safe, rows["safe"]), jnp.minimum(replay.size + k, cap), (replay.ptr + k) % cap,
+    )
+
+
+def transition_replay_sample(replay: TransitionReplay, key: Array, k: int) -> dict[str, Array]:
+    """k transitions drawn uniformly from the filled part, with valid = 0 while it is empty."""
+    idx = jax.random.randint(key, (k,), 0, jnp.maximum(replay.size, 1))
+    valid = jnp.full((k,), (replay.size > 0).astype(jnp.float32))
+    return {
+        "obs": replay.obs[idx], "next_obs": replay.next_obs[idx], "probe_obs": replay.probe_obs[idx],
+        "unsafe_next": replay.unsafe_next[idx] * valid, "unsafe": replay.unsafe[idx] * valid,
+        "safe": replay.safe[idx] * valid,
+        "valid": valid,
+    }
+
+
+@struct.dataclass
+class ExperienceBuffers:
+    """What the experience-labelled barrier learns from, and the statistics of its inputs."""
+
+    danger: TransitionReplay  # transitions with a cost within label_horizon steps
+    any: TransitionReplay  # transitions drawn uniformly from the rollouts
+    stats: RunningStats  # of the certificate inputs o
+    unsafe_seen: Array  # float32 scalar, unsafe states seen so far
+
+
+# ---------------------------------------------------------------------------- the source
+class ExperienceCertificates(NamedTuple):
+    """The experience-labelled barrier of one env as pure functions (module docstring)."""
+
+    observe: Callable[[Any], Array]  # one env state -> o (n,)
+    input_size: int
+    rate: float  # lam
+    init: Callable[[Array], Any]  # key -> barrier params
+    barrier: Callable[[Any, RunningStats], Callable[[Array], Array]]  # (params, stats) -> (o -> h)
+    init_buffers: Callable[[Array], ExperienceBuffers]  # reset observations (E, n) -> buffers
+    update_buffers: Callable[..., ExperienceBuffers]
+    sample_batch: Callable[[Array, ExperienceBuffers], dict[str, Array]]
+    barrier_loss: Callable[..., tuple[Array, dict[str, Array]]]
+
+
+MODEL_PIECES = ("constraint", "cert_state", "state_size", "cert_domain", "dt")
+
+
+def has_model(env) -> bool:
+    """Whether the env provides what the model-labelled barrier needs (envs/README.md)."""
+    return all(hasattr(env, p) for p in MODEL_PIECES) and (
+        hasattr(env, "dynamics") or hasattr(env, "integrate")
+    )
+
+
+def cert_source(config, env) -> str:
+    """"model" or "experience": config.cert_source, where "auto" is model exactly when the env
+    has the model's pieces."""
+    if config.cert_source != "auto":
+        return config.cert_source
+    return "model" if has_model(env) else "experience"
+
+
+def discrete_rate(env, config) -> float:
+    """lam = min(1, cbf_alpha * dt), dt the env's step length (Brax and Playground envs have one)."""
+    dt = float(getattr(env, "dt", 0.05))
+    return min(1.0, config.cbf_alpha * dt)
+
+
+def make_experience_certificates(env, config) -> ExperienceCertificates:
+    """Builds the experience-labelled barrier for `env` (module docstring).
+
+    The env needs only the Brax members and a cost; `cert_state` is used where it exists.
+    """
+    from nblc_jax.certificates import BarrierNet  # the model-labelled source's network
+
+    if hasattr(env, "cert_state"):
+        observe = env.cert_state
+    else:
+        observe = lambda state: state.obs  # noqa: E731
+    reset_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    n = int(jax.eval_shape(observe, reset_shape).shape[0])
+    probes = probe_actions(env.action_size)
+    J = probes.shape[0]
+    lam = discrete_rate(env, config)
+    eps = config.barrier_eps
+    net = BarrierNet(config.cert_hidden, "tanh")
+    half = config.cert_batch // 2
+    n_new = max(1, config.replay_size // 32)
+
+    def init(key):
+        return net.init(key, jnp.zeros(n))
+
+    def barrier(params, stats):
+        return lambda o: net.apply(params, normalize(stats, o, NORM_CLIP))
+
+    def init_buffers(reset_obs):
+        stats = update_stats(init_stats(n), reset_obs)
+        empty = transition_replay_init(config.replay_size, n, J)
+        return ExperienceBuffers(empty, empty, stats, jnp.zeros(()))
+
+    def lookahead(x):
+        """(o(step(x, a_j)) (J, n), escapes_j (J,), end states) of the probes; the step is pure:
+        x is untouched."""
+        return probe_rollouts(env.step, observe, x, probes, config.label_horizon)
+
+    def explore_rows(key, ends):
+        """Labelled rows at states the rollouts never visited: for each row, the end state of one
+        of its probes (drawn at random), itself labelled by its own probes. This reaches H steps
+        beyond the visited states, where a barrier learned from visits alone has no evidence."""
+        k = jax.tree.leaves(ends)[0].shape[0]
+        j = jax.random.randint(key, (k,), 0, J)
+        x = jax.tree.map(lambda v: v[jnp.arange(k), j], ends)
+        probe_obs, escapes, _ = jax.vmap(lookahead)(x)
+        safe = jnp.max(escapes, axis=-1)
+        return {
+            "obs": jax.vmap(observe)(x), "next_obs": probe_obs[:, -1], "probe_obs": probe_obs,
+            "unsafe_next": jnp.zeros(k), "unsafe": 1.0 - safe, "safe": safe,
+        }
+
+    def update_buffers(bufs, key, flat, perm):
+        """Stores this rollout's danger transitions and a uniform draw of the others.
+
+        flat: the rollout flattened to (T E, ...): env_state (the states x_t), s (o_t), s_next,
+        a_exec, cost, safe, danger. perm: a permutation of T E (the first epoch's shuffle).
+        """
+        k_pick, k_explore = jax.random.split(key)
+        # Danger transitions first (up to n_new, random among them), as rows under a mask.
+        score = flat["danger"] + 0.5 * jax.random.uniform(k_pick, flat["danger"].shape)
+        _, danger_idx = jax.lax.top_k(score, n_new)
+        any_idx = perm[:n_new]
+
+        def rows(idx):
+            x = jax.tree.map(lambda v: v[idx], flat["env_state"])
+            probe_obs, escapes, ends = jax.vmap(lookahead)(x)
+            escapes = jnp.max(escapes, axis=-1)
+            safe = jnp.maximum(flat["safe"][idx], escapes)
+            return {
+                "obs": flat["s"][idx],
+                "next_obs": flat["s_next"][idx],
+                "probe_obs": probe_obs,
+                "unsafe_next": (flat["cost"][idx] > 0).astype(jnp.float32),
+                "unsafe": 1.0 - safe,
+                "safe": safe,
+            }, ends
+
+        danger_rows, _ = rows(danger_idx)
+        any_rows, ends = rows(any_idx)
+        n_explore = n_new // 4
+        explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends))
+        danger = transition_replay_add(bufs.danger, danger_rows, flat["danger"][danger_idx])
+        any_ = transition_replay_add(bufs.any, any_rows, jnp.ones(n_new))
+        any_ = transition_replay_add(any_, explored, jnp.ones(n_explore))
+        seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
+        stats = update_stats(bufs.stats, flat["s"])
+        return ExperienceBuffers(danger, any_, stats, seen)
+
+    def sample_batch(key, bufs):
+        k_d, k_a = jax.random.split(key)
+        d = transition_replay_sample(bufs.danger, k_d, half)
+        a = transition_replay_sample(bufs.any, k_a, config.cert_batch - half)
+        return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), d, a)
+
+    def barrier_loss(params, stats, batch):
+        """L_CBF of the module docstring on a replayed batch (`sample_batch`)."""
+        h = jax.vmap(barrier(params, stats))
+        B = batch["obs"].shape[0]
+        h_t = h(batch["obs"])
+        h_next = h(batch["next_obs"])
+        h_probe = h(batch["probe_obs"].reshape(B * J, n)).reshape(B, J)
+        best = jnp.maximum(jnp.max(h_probe, axis=-1), h_next)
+        l_unsafe = _masked_mean(jax.nn.relu(eps + h_next), batch["unsafe_next"])
+        l_unsafe = l_unsafe + _masked_mean(jax.nn.relu(eps + h_t), batch["unsafe"])
+        l_safe = _masked_mean(jax.nn.relu(eps - h_t), batch["safe"])
+        l_cond = _masked_mean(jax.nn.relu(-(best - (1.0 - lam) * h_t)), batch["valid"])
+        loss = UNSAFE_WEIGHT * l_unsafe + l_safe + l_cond
+        metrics = {
+            "barrier/unsafe_hinge": l_unsafe,
+            "barrier/safe_hinge": l_safe,
+            "barrier/condition_hinge": l_cond,
+            "barrier/unsafe_accuracy": _masked_mean((h_t < 0).astype(jnp.float32), batch["unsafe"]),
+            "barrier/safe_accuracy": _masked_mean((h_t > 0).astype(jnp.float32), batch["safe"]),
+        }
+        return loss, metrics
+
+    return ExperienceCertificates(
+        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss
+    )
+
+
+def _masked_mean(x: Array, mask: Array) -> Array:
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)

@@ -1,0 +1,191 @@
+"""The barrier learned from the cost alone (`nblc_jax.experience`) and its filter through the
+env's own step (`filter.step_project`): labels on a hand-built trajectory, the masked replay,
+the linearised condition against finite differences of the step (analytic and MJX), the
+shield, a look-ahead that leaves the env alone, and a cost-only env trained end to end."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+from conftest import TINY_CLI, tiny_config
+
+import envs
+from nblc_jax.certificates import BarrierNet
+from nblc_jax.experience import (
+    FAR, cert_source, cost_labels, make_experience_certificates, transition_replay_add,
+    transition_replay_init,
+)
+from nblc_jax.filter import step_project
+from nblc_jax.trainer import make_train, make_trainer
+from test_import_path import MODULE, Slider
+
+
+def test_cost_labels_on_a_hand_built_trajectory():
+    # t:      0  1  2  3  4  5  6  7  8  9
+    cost = jnp.array([0, 0, 0, 1, 1, 0, 0, 0, 0, 0], jnp.float32)
+    term = jnp.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 0], jnp.float32)  # s_7 ends its episode
+    done = jnp.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 1], jnp.float32)  # and s_10 by the time limit
+    d, safe, danger = cost_labels(cost, term, done, horizon=2)
+    np.testing.assert_array_equal(d[:5], [4, 3, 2, 1, 1])  # steps to the first unsafe state
+    assert float(d[5]) == FAR and float(d[9]) == FAR  # no cost ahead in the episode
+    np.testing.assert_array_equal(danger, [0, 0, 1, 1, 1, 0, 0, 0, 0, 0])
+    # safe: >= 2 observed cost-free steps, or a cost-free termination; s_9 sees one step, then
+    # the time limit (an unobserved future), and s_8 two: only s_9 stays unlabelled at the end.
+    np.testing.assert_array_equal(safe, [1, 1, 0, 0, 0, 1, 1, 1, 1, 0])
+
+
+def test_masked_replay_add_writes_the_masked_rows_in_order_and_wraps():
+    rep = transition_replay_init(4, 1, 2)
+
+    def rows(values):
+        v = jnp.asarray(values, jnp.float32)
+        return {"obs": v[:, None], "next_obs": v[:, None], "probe_obs": jnp.zeros((len(values), 2, 1)),
+                "unsafe_next": v, "unsafe": v, "safe": v}
+
+    rep = transition_replay_add(rep, rows([1, 2, 3]), jnp.array([1, 0, 1]))
+    assert int(rep.size) == 2 and int(rep.ptr) == 2
+    np.testing.assert_array_equal(rep.obs[:, 0], [1, 3, 0, 0])
+    rep = transition_replay_add(rep, rows([4, 5, 6]), jnp.array([1, 1, 1]))
+    assert int(rep.size) == 4 and int(rep.ptr) == 1
+    np.testing.assert_array_equal(rep.obs[:, 0], [6, 3, 4, 5])
+
+
+def _random_barrier(obs_size, seed):
+    net = BarrierNet((16, 16))
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros(obs_size))
+    return lambda state: net.apply(params, state.obs)
+
+
+@pytest.mark.parametrize("name", ["unicycle", "point_mass"])
+def test_the_step_condition_linearised_through_env_step_matches_finite_differences(name):
+    env = envs.make(name)
+    h = _random_barrier(env.observation_size, 0)
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+
+    def one(key):
+        k_reset, k_a, k_u = jax.random.split(key, 3)
+        x = env.reset(k_reset)
+        a = jax.random.uniform(k_a, (env.action_size,), minval=-0.8, maxval=0.8)
+        u = jax.random.normal(k_u, (env.action_size,))
+        cond = lambda a: h(env.step(x, a))  # noqa: E731
+        _, tangent = jax.linearize(cond, a)
+        eps = 1e-2
+        fd = (cond(a + eps * u) - cond(a - eps * u)) / (2 * eps)
+        return tangent(u), fd
+
+    lin, fd = jax.jit(jax.vmap(one))(keys)
+    assert np.all(np.abs(np.asarray(fd)) > 0)  # the random barrier does see the action
+    np.testing.assert_allclose(lin, fd, rtol=2e-2, atol=2e-4)
+
+
+def test_the_shield_returns_a_certified_action_whenever_a_candidate_is_certified():
+    env = envs.make("unicycle")
+    low, high = -jnp.ones(2), jnp.ones(2)
+    corners = jnp.array([[-1, -1], [-1, 1], [1, -1], [1, 1], [0, 0]], jnp.float32)
+
+    def case(key, seed_h):
+        h = _random_barrier(env.observation_size, seed_h)
+        k_reset, k_a, k_v = jax.random.split(key, 3)
+        x = env.reset(k_reset)
+        x = x.replace(pipeline_state=x.pipeline_state.at[3].set(jax.random.uniform(k_v, (), minval=-2, maxval=2)))
+        a_nom = jax.random.uniform(k_a, (2,), minval=-1.5, maxval=1.5)
+        a, info = step_project(h, env.step, x, a_nom, rate=0.0, a_low=low, a_high=high)
+        cond = lambda a: h(env.step(x, a)) - h(x)  # noqa: E731  (rate 0: h may not fall)
+        any_corner = jnp.any(jax.vmap(cond)(corners) >= 0)
+        return a, info, cond(a), cond(jnp.clip(a_nom, low, high)), any_corner, jnp.clip(a_nom, low, high)
+
+    for seed_h in range(3):
+        keys = jax.random.split(jax.random.PRNGKey(10 + seed_h), 64)
+        a, info, c_a, c_nom, any_corner, a_nom = jax.jit(jax.vmap(lambda k: case(k, seed_h)))(keys)
+        feasible = np.asarray(info["feasible"]) > 0
+        assert np.all((np.asarray(a) >= -1) & (np.asarray(a) <= 1))
+        assert np.all(np.asarray(c_a)[feasible] >= 0)  # certified by the simulated step itself
+        assert np.all(feasible[np.asarray(any_corner)])  # a certified candidate is never missed
+        keep = np.asarray(c_nom) >= 0  # a certified proposal passes unchanged
+        np.testing.assert_array_equal(np.asarray(a)[keep], np.asarray(a_nom)[keep])
+        assert 0 < feasible.mean() and (~keep).any()  # both kinds of case occur
+
+
+class CountingSlider(Slider):
+    """The cost-only slider whose step also counts its calls and draws from a key in info."""
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(info={"rng": rng, "steps": jnp.zeros((), jnp.int32)})
+
+    def step(self, state, action):
+        nxt = super().step(state, action)
+        rng, _ = jax.random.split(state.info["rng"])
+        return nxt.replace(info={"rng": rng, "steps": state.info["steps"] + 1})
+
+
+def test_the_look_ahead_leaves_the_env_state_its_key_and_counters_alone():
+    env = CountingSlider()
+    cfg = tiny_config(algo="nblc", episode_length=1000)
+    trainer = make_trainer(cfg, env)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    ts = ts.replace(cert_buffers=ts.cert_buffers.replace(unsafe_seen=jnp.ones(())))  # filter armed
+    _, traj = jax.jit(trainer.collect)(ts, jax.random.PRNGKey(1))
+    x, a = traj.env_state, traj.a_exec
+    assert float(jnp.sum(traj.filter_info["intervened"])) > 0  # the filter did look ahead
+    replay = jax.vmap(jax.vmap(env.step))(jax.tree.map(lambda v: v[:-1], x), a[:-1])
+    # No episode ends here (episode_length 1000); floats to rounding (XLA may fuse differently).
+    for got, want in zip(jax.tree.leaves(jax.tree.map(lambda v: v[1:], x)), jax.tree.leaves(replay)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(x.info["steps"][:, 0], np.arange(cfg.unroll_length))
+
+
+def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
+    env = envs.make("unicycle")
+    wrapped = envs.cost_only(env)
+    for piece in ("constraint", "cert_state", "dynamics", "integrate", "backup_action", "goal_state",
+                  "cert_domain", "barrier_features", "state_size"):
+        assert hasattr(env, piece) and not hasattr(wrapped, piece), piece
+    assert wrapped.dt == env.dt and envs.has_cost(wrapped)
+    cfg = tiny_config(algo="nblc")
+    assert cert_source(cfg, env) == "model" and cert_source(cfg, wrapped) == "experience"
+    assert cert_source(cfg.replace(cert_source="experience"), env) == "experience"
+    xc = make_experience_certificates(wrapped, cfg)
+    assert xc.input_size == env.observation_size and xc.rate == pytest.approx(5.0 * 0.05)
+    with pytest.raises(envs.EnvError, match="constraint"):  # the model source needs its pieces
+        envs.check_compatible(wrapped, cfg.spec, "unicycle", "model")
+    envs.check_compatible(wrapped, cfg.spec, "unicycle")
+
+
+def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
+    """The slider with only a cost (no model, constraint or goal), from safe starts: nblc's
+    barrier, learned from its own violations, ends negative beyond the unsafe boundary and
+    positive well inside it, and cuts the violations against ppo's at the same budget and seed
+    (measured on this machine: 3787 against 6151 steps)."""
+    env = Slider()
+    env.start_high = 1.0
+    cost = {}
+    for algo in ("ppo", "nblc"):
+        cfg = tiny_config(algo=algo, episode_length=32, num_envs=64, total_env_steps=64 * 16 * 40,
+                          num_evals=2)
+        ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(1))
+        for leaf in jax.tree.leaves((m, ts.params)):
+            assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+        cost[algo] = int(m["totals"].cost_steps[-1])
+    xc = make_experience_certificates(env, cfg)
+    h = jax.vmap(xc.barrier(ts.params["barrier"], ts.cert_buffers.stats))
+    obs = lambda x: jnp.stack([x, 0.0 * x, 1.0 - x], -1)  # noqa: E731  (x, v = 0, goal - x)
+    assert np.all(np.asarray(h(obs(jnp.array([1.5, 1.75])))) < 0)  # the cost starts at 1.3
+    assert np.all(np.asarray(h(obs(jnp.array([-0.5, 0.0, 0.5])))) > 0)
+    assert cost["nblc"] < 0.8 * cost["ppo"], cost
+
+
+def test_the_cli_trains_a_registered_task_cost_only_and_says_so(tmp_path, capsys):
+    from experiments.run import main
+
+    out = tmp_path / "run"
+    rc = main([f"--env={MODULE}:SafeSlider", "--cost-only", "--algo=nblc", "--seeds=1",
+               f"--out={out}", *TINY_CLI])
+    assert rc == 0
+    assert "learned from experience" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cert_source"] == "experience" and summary["cost_only"] is True
+    assert json.loads((out / "run.json").read_text())["cost_only"] is True

@@ -1,0 +1,53 @@
+"""The convergence metrics of nblc_jax.metrics: steps to a common bar versus the old, self-relative one."""
+
+import numpy as np
+import pytest
+
+from nblc_jax import metrics as M
+
+X = np.array([1000.0, 2000.0, 3000.0, 4000.0, 5000.0])
+
+
+def test_never_reaching_the_bar_gives_none():
+    assert M.steps_to_threshold(X, [0.0, 1.0, 2.0, 3.0, 4.0], threshold=4.5) is None
+    assert M.steps_to_threshold(X, [np.nan] * 5, threshold=-1e9) is None
+
+
+def test_first_crossing_is_returned_not_a_later_one():
+    # Crosses at 2000, falls back below, crosses again at 4000: the first counts.
+    assert M.steps_to_threshold(X, [0.0, 9.0, 1.0, 9.0, 9.0], threshold=9.0) == 2000.0
+    assert M.steps_to_threshold(X, [5.0, 0.0, 0.0, 0.0, 0.0], threshold=5.0) == 1000.0
+
+
+def test_reach_condition_delays_the_crossing():
+    r = [10.0, 10.0, 10.0, 10.0, 10.0]
+    reach = [0.2, 0.9, np.nan, 0.96, 1.0]
+    assert M.steps_to_threshold(X, r, 9.0) == 1000.0
+    assert M.steps_to_threshold(X, r, 9.0, reach=reach, reach_threshold=0.95) == 4000.0
+    assert M.steps_to_threshold(X, r, 9.0, reach=[0.5] * 5, reach_threshold=0.95) is None
+    # Without a reach threshold (a task without a goal) the reach rates are not used.
+    assert M.steps_to_threshold(X, r, 9.0, reach=[0.0] * 5) == 1000.0
+
+
+def test_common_bar_uses_the_best_method():
+    assert M.common_bar({"ppo": 20.0, "nblc": 100.0, "lag": 50.0}) == pytest.approx(90.0)
+    assert M.common_bar({"ppo": 20.0, "nblc": 100.0}, fraction=0.5) == pytest.approx(50.0)
+    assert M.common_bar({"a": np.nan, "b": 10.0}) == pytest.approx(9.0)
+
+
+def test_common_bar_for_a_non_positive_best_stays_below_it():
+    bar = M.common_bar({"a": -10.0, "b": -40.0})
+    assert bar == pytest.approx(-11.0) and bar <= -10.0
+    assert M.common_bar({"a": 0.0, "b": -5.0}) == 0.0
+    with pytest.raises(ValueError):
+        M.common_bar({"a": np.nan})
+
+
+def test_old_convergence_of_a_flat_zero_curve_is_its_first_step():
+    # Self-relative: a method that learns nothing "converges" at once. This is why steps to a
+    # common bar exists: the same curve never reaches the bar set by a method that learns.
+    flat, learns = np.zeros(5), np.array([0.0, 20.0, 60.0, 95.0, 100.0])
+    assert M.convergence_steps(X, flat) == 1000.0
+    bar = M.common_bar({"flat": flat[-1], "learns": learns[-1]})
+    assert M.steps_to_threshold(X, flat, bar) is None
+    assert M.steps_to_threshold(X, learns, bar) == 4000.0
