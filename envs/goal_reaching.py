@@ -24,6 +24,10 @@ class GoalReachingEnv(Env):
     """A Brax Env whose physics state is the vector s (pipeline_state) and whose episode is the
     one above. Subclasses provide `integrate(s, a)`, `constraint(s)` and `_obs(s, goal)`."""
 
+    def observation_at(self, s: jax.Array, goal: jax.Array) -> jax.Array:
+        """The observation at physics state s with the goal position (2,): for pictures."""
+        return self._obs(s, goal)
+
     def _first_state(self, s: jax.Array, goal: jax.Array) -> State:
         """The reset State at physics state s with the goal position (2,) in info."""
         zero = jnp.zeros(())

@@ -21,21 +21,26 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def trajectories(trainer, env, ts, key, n: int, length: int):
-    """n deterministic episodes: positions (length, n, n_state), intervened (length, n), alive."""
+def trajectories(trainer, env, inner, ts, key, n: int, length: int):
+    """n deterministic episodes: states (length, n, n_state) of the `inner` env (the one behind
+    `envs.cost_only`, or env itself), intervened (length, n), alive (length, n)."""
     state = jax.vmap(env.reset)(jax.random.split(key, n))
 
     def step(carry, _):
         state, alive = carry
-        _, _, _, a, info, s, _ = trainer.act(ts.params, ts.obs_stats, state, None, ts.iteration)
+        _, _, _, a, info, _, _ = trainer.act(
+            ts.params, ts.obs_stats, state, None, ts.iteration, ts.cert_buffers
+        )
         nxt = jax.vmap(env.step)(state, a)
+        s = jax.vmap(inner.cert_state)(state)
         return (nxt, alive * (1.0 - nxt.done)), (s, info["intervened"], alive)
 
     _, out = jax.lax.scan(step, (state, jnp.ones(n)), None, length=length)
     return jax.device_get(out)
 
 
-def draw(path, env, trainer, certs, ts, traj, title):
+def draw(path, env, trainer, certs, ts, traj, title, barrier=None):
+    """The picture of the module docstring; `barrier` (s -> h) overrides certs.barrier."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -53,12 +58,12 @@ def draw(path, env, trainer, certs, ts, traj, title):
     handles = [plt.Line2D([], [], color="tab:red", label="true boundary d = 0")]
     if "barrier" in ts.params:
         for speed, style in ((0.0, "-"), (1.5, "--")):
-            h = certs.barrier(ts.params["barrier"])
+            h = barrier if barrier is not None else certs.barrier(ts.params["barrier"])
             H = np.asarray(jax.vmap(lambda xy: h(env.planar_state(xy, speed=speed)))(grid)).reshape(X.shape)
             ax.contour(X, Y, H, levels=[0.0], colors="tab:blue", linestyles=style, linewidths=1.2)
             handles.append(plt.Line2D([], [], color="tab:blue", ls=style,
                                       label=f"learned h = 0, speed {speed} heading pi/4"))
-    if "lyapunov" in ts.params:
+    if "lyapunov" in ts.params and certs is not None:
         goal = env.goal_state(env.reset(jax.random.PRNGKey(0)))
         V = certs.lyapunov(ts.params["lyapunov"], goal)
         Vg = np.asarray(jax.vmap(lambda xy: V(env.planar_state(xy)))(grid)).reshape(X.shape)
@@ -87,6 +92,7 @@ def main(argv=None) -> int:
     from experiments.run import UsageError
     from nblc_jax import metrics as M
     from nblc_jax.certificates import make_certificates
+    from nblc_jax.experience import cert_source, make_experience_certificates
     from nblc_jax.checkpoint import Checkpointer
     from nblc_jax.config import Config, ConfigError, load_json_object
     from nblc_jax.trainer import SEED_AXES, has_goal_metric, make_trainer
@@ -101,7 +107,8 @@ def main(argv=None) -> int:
         args = p.parse_args(argv)
         meta = load_json_object(os.path.join(args.run_dir, "run.json"))
         config = Config.from_json(os.path.join(args.run_dir, "config.json"))
-        env = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
+        inner = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
+        env = envs.cost_only(inner) if meta.get("cost_only") else inner
         ckpt = Checkpointer(os.path.join(args.run_dir, "checkpoints"))
         if ckpt.latest_step() is None:
             raise UsageError(f"{args.run_dir} has no checkpoint yet")
@@ -119,12 +126,21 @@ def main(argv=None) -> int:
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
     summary = M.eval_summary(ev, has_goal_metric(env))
     print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]), **summary}, indent=2))
-    if hasattr(env, "draw_layout") and hasattr(env, "planar_state"):
+    if all(hasattr(inner, a) for a in ("draw_layout", "planar_state", "cert_state", "constraint")):
         one = jax.tree.map(lambda x: x[args.seed], ts.replace(iteration=None)).replace(iteration=ts.iteration)
-        traj = trajectories(trainer, env, one, jax.random.PRNGKey(7), 12, config.episode_length)
-        certs = make_certificates(env, config) if ("barrier" in one.params or "lyapunov" in one.params) else None
+        traj = trajectories(trainer, env, inner, one, jax.random.PRNGKey(7), 12, config.episode_length)
+        certs, barrier = None, None
+        if cert_source(config, env) == "experience" and "barrier" in one.params:
+            # h sees observations: draw it at the planar states, goal at its nominal place
+            xc = make_experience_certificates(env, config)
+            h_o = xc.barrier(one.params["barrier"], one.cert_buffers.stats)
+            goal = inner.reset(jax.random.PRNGKey(0)).info["goal"]
+            barrier = lambda s: h_o(inner.observation_at(s, goal))  # noqa: E731
+        elif "barrier" in one.params or "lyapunov" in one.params:
+            certs = make_certificates(env, config)
         path = args.out or os.path.join(args.run_dir, "evaluation.png")
-        draw(path, env, trainer, certs, one, traj, f"{meta['env']} / {config.algo}, seed {args.seed}")
+        draw(path, inner, trainer, certs, one, traj, f"{meta['env']} / {config.algo}"
+             f"{' (cost only)' if meta.get('cost_only') else ''}, seed {args.seed}", barrier)
         print(f"picture: {path}")
     return 0
 

@@ -60,12 +60,14 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from nblc_jax.certificates import BarrierNet
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
 
 Array = jax.Array
 UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
 FAR = 1e9  # "no cost ahead" in step counts
 NORM_CLIP = 10.0
+EXPLORE_FRACTION = 0.25  # of the uniformly drawn rows whose probe end states are labelled too
 
 
 def probe_actions(m: int) -> Array:
@@ -246,8 +248,6 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
 
     The env needs only the Brax members and a cost; `cert_state` is used where it exists.
     """
-    from nblc_jax.certificates import BarrierNet  # the model-labelled source's network
-
     if hasattr(env, "cert_state"):
         observe = env.cert_state
     else:
@@ -320,7 +320,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
 
         danger_rows, _ = rows(danger_idx)
         any_rows, ends = rows(any_idx)
-        n_explore = n_new // 4
+        n_explore = max(1, int(EXPLORE_FRACTION * n_new))
         explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends))
         danger = transition_replay_add(bufs.danger, danger_rows, flat["danger"][danger_idx])
         any_ = transition_replay_add(bufs.any, any_rows, jnp.ones(n_new))

@@ -178,7 +178,7 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     assert cost["nblc"] < 0.8 * cost["ppo"], cost
 
 
-def test_the_cli_trains_a_registered_task_cost_only_and_says_so(tmp_path, capsys):
+def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, capsys):
     from experiments.run import main
 
     out = tmp_path / "run"
@@ -189,3 +189,7 @@ def test_the_cli_trains_a_registered_task_cost_only_and_says_so(tmp_path, capsys
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cert_source"] == "experience" and summary["cost_only"] is True
     assert json.loads((out / "run.json").read_text())["cost_only"] is True
+    from experiments.evaluate import main as evaluate  # restores the experience buffers too
+
+    assert evaluate([str(out), "--episodes=4"]) == 0
+    assert '"episodes": 4' in capsys.readouterr().out
