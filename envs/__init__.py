@@ -10,6 +10,9 @@ An env from an import path may be a Brax `Env` or any object with the same four 
 state has `obs`, `reward`, `done`, `metrics`, `info` and `replace`: a MuJoCo Playground env, whose
 state keeps the physics in `data` rather than `pipeline_state`, qualifies as it is. The trainer
 reads nothing else, so no adapter is needed.
+
+`with_cost(env, cost_fn)` gives an env without a cost one; `cost_only(env)` hides every piece of
+the constrained protocol, so that a registered task is trained as an outside env would be.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ import operator
 from typing import Any, Callable
 
 import jax
-from brax.envs.base import Env
+import jax.numpy as jnp
+from brax.envs.base import Env, Wrapper
 
 from envs.cartpole import Cartpole
 from envs.point_mass import PointMass
@@ -187,15 +191,46 @@ class CostOnly(Env):
         return self._env
 
 
+class WithCost(Wrapper):
+    """An env given a cost: `state.info["cost"] = cost_fn(state)` after every step (0 at reset),
+    for a Brax env (say one of `brax.envs`) that has none. Everything else is the env's own."""
+
+    def __init__(self, env: Env, cost_fn: Callable[[Any], jax.Array]):
+        super().__init__(env)
+        self.cost_fn = cost_fn
+
+    def reset(self, rng: jax.Array):
+        state = self.env.reset(rng)
+        return state.replace(info={**state.info, "cost": jnp.zeros(())})
+
+    def step(self, state, action: jax.Array):
+        state = self.env.step(state, action)
+        cost = jnp.asarray(self.cost_fn(state), jnp.float32)
+        return state.replace(info={**state.info, "cost": cost})
+
+
+def with_cost(env: Env, cost_fn: Callable[[Any], jax.Array]) -> WithCost:
+    """`env` with the cost `cost_fn(state)` (> 0 on a violating step) in `state.info` (see `WithCost`)."""
+    return WithCost(env, cost_fn)
+
+
 def cost_only(env: Env) -> CostOnly:
     """`env` with only what an outside constrained env provides (see `CostOnly`)."""
     return CostOnly(env)
 
 
-def default_overrides(name: str) -> dict[str, Any]:
-    """Config values the named task needs, before the user's own overrides."""
+EPISODE_KEYS = ("episode_length", "total_env_steps")  # what a task's overrides may say of itself
+
+
+def default_overrides(name: str, cost_only: bool = False) -> dict[str, Any]:
+    """Config values the named task needs, before the user's own overrides.
+
+    cost_only=True keeps only its episode length and budget: its certificate settings were
+    chosen for the model-labelled barrier, and an outside env would bring none.
+    """
     if name in REGISTRY:
-        return dict(REGISTRY[name].overrides)
+        values = dict(REGISTRY[name].overrides)
+        return {k: v for k, v in values.items() if k in EPISODE_KEYS} if cost_only else values
     return {"episode_length": 1000}
 
 

@@ -318,7 +318,7 @@ def bench_algos(args) -> dict:
     env = envs.make(args.env)
     if args.cost_only:  # what ppo sees is the same; nblc learns its barrier from experience
         env = envs.cost_only(env)
-    base = {**envs.default_overrides(args.env), "num_envs": args.num_envs}
+    base = {**envs.default_overrides(args.env, args.cost_only), "num_envs": args.num_envs}
     algos = args.algos.split(",")
     compiled = {}
     for algo in algos:  # compile everything first; then time samples in alternation

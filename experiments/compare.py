@@ -197,7 +197,7 @@ def main(argv=None) -> int:
         env = envs.make(args.env)
         if args.cost_only:
             env = envs.cost_only(env)
-        base = {**envs.default_overrides(args.env), **parse_set(args.set)}
+        base = {**envs.default_overrides(args.env, args.cost_only), **parse_set(args.set)}
         if args.total_steps is not None:
             base["total_env_steps"] = args.total_steps
         if args.num_envs is not None:

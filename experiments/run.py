@@ -95,7 +95,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UsageError(f"--{name.replace('_', '-')}={value}: must be >= 1")
-    values: dict[str, Any] = dict(envs.default_overrides(args.env))
+    values: dict[str, Any] = dict(envs.default_overrides(args.env, args.cost_only))
     values["algo"] = DEFAULT_ALGO
     if args.config:
         values.update(load_json_object(args.config))

@@ -68,6 +68,7 @@ UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boun
 FAR = 1e9  # "no cost ahead" in step counts
 NORM_CLIP = 10.0
 EXPLORE_FRACTION = 0.25  # of the uniformly drawn rows whose probe end states are labelled too
+EXPLORE_REACH = 1  # how far those states lie from the visited ones, in probe horizons
 
 
 def probe_actions(m: int) -> Array:
@@ -285,6 +286,10 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         k = jax.tree.leaves(ends)[0].shape[0]
         j = jax.random.randint(key, (k,), 0, J)
         x = jax.tree.map(lambda v: v[jnp.arange(k), j], ends)
+        if EXPLORE_REACH > 1:  # hold the same probe on, to reach farther from the visits
+            hold = lambda x, a: jax.lax.fori_loop(  # noqa: E731
+                0, (EXPLORE_REACH - 1) * config.label_horizon, lambda _, x: env.step(x, a), x)
+            x = jax.vmap(hold)(x, probes[j])
         probe_obs, escapes, _ = jax.vmap(lookahead)(x)
         safe = jnp.max(escapes, axis=-1)
         return {

@@ -242,7 +242,8 @@ def step_project(
         c(a) = h(step(x, a)) - (1 - rate) h(x) - margin  >=  0,
 
     the discrete-time barrier condition (h over env states, e.g. a network of the observation).
-    The problem solved is  min_a |a - a_nom|^2  s.t.  c(a) >= 0,  a_low <= a <= a_high:
+    The problem solved is  min_a |a - clip(a_nom)|^2  s.t.  c(a) >= 0,  a_low <= a <= a_high
+    (the proposal clipped to the box first, as the trainer's already are):
 
       1. c is linearised at the proposal by `jax.linearize` through `step` (one forward pass and
          m tangents) and the proposal projected exactly onto that halfspace and the box;

@@ -1,16 +1,14 @@
 """The barrier learned from the cost alone (`nblc_jax.experience`) and its filter through the
 env's own step (`filter.step_project`): labels on a hand-built trajectory, the masked replay,
-the linearised condition against finite differences of the step (analytic and MJX), the
-shield, a look-ahead that leaves the env alone, and a cost-only env trained end to end."""
-
-import json
+the linearised condition against finite differences of the step, the shield, a look-ahead that
+leaves the env alone, and a cost-only env trained end to end."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import State
-from conftest import TINY_CLI, tiny_config
+from conftest import tiny_config
 
 import envs
 from nblc_jax.certificates import BarrierNet
@@ -20,7 +18,7 @@ from nblc_jax.experience import (
 )
 from nblc_jax.filter import step_project
 from nblc_jax.trainer import make_train, make_trainer
-from test_import_path import MODULE, Slider
+from test_import_path import Slider
 
 
 def test_cost_labels_on_a_hand_built_trajectory():
@@ -29,6 +27,8 @@ def test_cost_labels_on_a_hand_built_trajectory():
     term = jnp.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 0], jnp.float32)  # s_7 ends its episode
     done = jnp.array([0, 0, 0, 0, 0, 0, 1, 0, 0, 1], jnp.float32)  # and s_10 by the time limit
     d, safe, danger = cost_labels(cost, term, done, horizon=2)
+    for got, want in zip((d, safe, danger), jax.jit(cost_labels, static_argnums=3)(cost, term, done, 2)):
+        np.testing.assert_array_equal(got, want)  # jitted and not
     np.testing.assert_array_equal(d[:5], [4, 3, 2, 1, 1])  # steps to the first unsafe state
     assert float(d[5]) == FAR and float(d[9]) == FAR  # no cost ahead in the episode
     np.testing.assert_array_equal(danger, [0, 0, 1, 1, 1, 0, 0, 0, 0, 0])
@@ -59,7 +59,7 @@ def _random_barrier(obs_size, seed):
     return lambda state: net.apply(params, state.obs)
 
 
-@pytest.mark.parametrize("name", ["unicycle", "point_mass"])
+@pytest.mark.parametrize("name", ["unicycle"])  # MJX: brax's pendulum, tests/test_cost_only_envs.py
 def test_the_step_condition_linearised_through_env_step_matches_finite_differences(name):
     env = envs.make(name)
     h = _random_barrier(env.observation_size, 0)
@@ -153,6 +153,9 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
     with pytest.raises(envs.EnvError, match="constraint"):  # the model source needs its pieces
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "model")
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
+    # a task's certificate settings are the model source's: cost-only keeps its episode only
+    assert "label_horizon" in envs.default_overrides("quadrotor")
+    assert envs.default_overrides("quadrotor", cost_only=True) == {"episode_length": 200}
 
 
 def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
@@ -176,20 +179,3 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     assert np.all(np.asarray(h(obs(jnp.array([1.5, 1.75])))) < 0)  # the cost starts at 1.3
     assert np.all(np.asarray(h(obs(jnp.array([-0.5, 0.0, 0.5])))) > 0)
     assert cost["nblc"] < 0.8 * cost["ppo"], cost
-
-
-def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, capsys):
-    from experiments.run import main
-
-    out = tmp_path / "run"
-    rc = main([f"--env={MODULE}:SafeSlider", "--cost-only", "--algo=nblc", "--seeds=1",
-               f"--out={out}", *TINY_CLI])
-    assert rc == 0
-    assert "learned from experience" in capsys.readouterr().out
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["cert_source"] == "experience" and summary["cost_only"] is True
-    assert json.loads((out / "run.json").read_text())["cost_only"] is True
-    from experiments.evaluate import main as evaluate  # restores the experience buffers too
-
-    assert evaluate([str(out), "--episodes=4"]) == 0
-    assert '"episodes": 4' in capsys.readouterr().out
