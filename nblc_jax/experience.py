@@ -53,7 +53,6 @@ learning from cost alone (docs/method.md measures them).
 
 from __future__ import annotations
 
-import itertools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -61,6 +60,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from nblc_jax.certificates import BarrierNet
+from nblc_jax.filter import box_probes
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
 
 Array = jax.Array
@@ -69,15 +69,6 @@ FAR = 1e9  # "no cost ahead" in step counts
 NORM_CLIP = 10.0
 EXPLORE_FRACTION = 0.25  # of the uniformly drawn rows whose probe end states are labelled too
 EXPLORE_REACH = 1  # how far those states lie from the visited ones, in probe horizons
-
-
-def probe_actions(m: int) -> Array:
-    """The corners of [-1, 1]^m and 0 for m <= 3, else the 2m face centres +-e_i and 0: (J, m)."""
-    if m <= 3:
-        corners = jnp.array(list(itertools.product([-1.0, 1.0], repeat=m)))
-    else:
-        corners = jnp.concatenate([jnp.eye(m), -jnp.eye(m)])
-    return jnp.concatenate([corners, jnp.zeros((1, m))])
 
 
 def state_cost(state) -> Array:
@@ -255,7 +246,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         observe = lambda state: state.obs  # noqa: E731
     reset_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     n = int(jax.eval_shape(observe, reset_shape).shape[0])
-    probes = probe_actions(env.action_size)
+    probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
     J = probes.shape[0]
     lam = discrete_rate(env, config)
     eps = config.barrier_eps

@@ -283,7 +283,7 @@ def step_project(
     a1 = project_at(a_nom)
     a2 = project_at(a1)
     if probes is None:
-        probes = _box_probes(a_low, a_high)
+        probes = box_probes(a_low, a_high)
     candidates = jnp.concatenate([jnp.stack([a_nom, a1, a2]), jnp.clip(probes, a_low, a_high)])
     c = jax.vmap(cond)(candidates)
     ok = c >= 0.0
@@ -297,8 +297,9 @@ def step_project(
     return a, info
 
 
-def _box_probes(a_low: Array, a_high: Array) -> Array:
-    """The corners of the box and its centre for m <= 3, else its face centres and centre."""
+def box_probes(a_low: Array, a_high: Array) -> Array:
+    """Probe actions of a box, (J, m): its corners and centre for m <= 3, else the centres of its
+    faces and its centre (the shield's candidates, and the experience labels' probes)."""
     m = a_low.shape[-1]
     mid = 0.5 * (a_low + a_high)
     if m <= 3:
