@@ -267,9 +267,9 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> No
     lyapunov = spec.learns_lyapunov and hasattr(env, "goal_state")
     source = None
     if spec.learns_barrier:
-        from nblc_jax.experience import has_model
+        from nblc_jax.experience import resolve_source
 
-        source = cert_source if cert_source != "auto" else ("model" if has_model(env) else "experience")
+        source = resolve_source(cert_source, env)
         lyapunov = lyapunov and source == "model"
     if spec.barrier == "oracle":
         needs += ["constraint"]

@@ -221,12 +221,17 @@ def has_model(env) -> bool:
     )
 
 
-def cert_source(config, env) -> str:
-    """"model" or "experience": config.cert_source, where "auto" is model exactly when the env
+def resolve_source(choice: str, env) -> str:
+    """"model" or "experience" for a `cert_source` choice: "auto" is model exactly when the env
     has the model's pieces."""
-    if config.cert_source != "auto":
-        return config.cert_source
+    if choice != "auto":
+        return choice
     return "model" if has_model(env) else "experience"
+
+
+def cert_source(config, env) -> str:
+    """The barrier source of a run: `resolve_source(config.cert_source, env)`."""
+    return resolve_source(config.cert_source, env)
 
 
 def discrete_rate(env, config) -> float:
