@@ -66,11 +66,10 @@ REGISTRY: dict[str, EnvSpec] = {
     "quadrotor": EnvSpec(
         Quadrotor,
         # The 6-state barrier (position constraints, thrust acting through the pitch) needs a
-        # longer backup horizon behind its labels (2 s of braking), a wider buffer, a gentler
-        # class-K gain and more pretraining than the planar tasks; with the defaults nblc
-        # violated more often than ppo (0.37 against 0.15 of training steps at 573k steps).
-        {"episode_length": 200, "label_horizon": 40, "barrier_buffer": 0.3, "cbf_alpha": 2.0,
-         "cert_pretrain_steps": 4000},
+        # wider buffer, a gentler class-K gain and more pretraining than the planar tasks; with
+        # the defaults nblc violated more often than ppo (0.37 against 0.15 of training steps at
+        # 573k steps). Its 2 s label horizon is derived (`certificates.backup_horizon`: 40 steps).
+        {"episode_length": 200, "barrier_buffer": 0.3, "cbf_alpha": 2.0, "cert_pretrain_steps": 4000},
         "planar quadrotor, two thrusts, floor and a disc obstacle (analytic)",
     ),
 }

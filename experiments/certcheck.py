@@ -10,9 +10,12 @@ with the env's model (`certificates.labels`) and prints, per seed:
 
     certified  = fraction of the states labelled safe on which h > 0
     false_safe = fraction of the states labelled unsafe on which h > 0
+    redraws    = how often `init` drew the barrier again because it came out dead
 
 A seed that certifies less than half of its safe states is marked DEAD: its filter would fall
-back to the backup action almost everywhere. Exit codes: 0 (also with dead seeds: this reports),
+back to the backup action almost everywhere. `init` itself checks this on its domain buffer and
+draws a dead barrier again (at most `trainer.MAX_REDRAWS` times), so a DEAD seed here is one that
+stayed dead after every redraw, or one that the test states judge differently. Exit codes: 0 (also with dead seeds: this reports),
 2 bad input.
 """
 
@@ -21,11 +24,11 @@ from __future__ import annotations
 import sys
 from typing import Sequence
 
-DEAD_BELOW = 0.5
 
 
 def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
-    """Per-seed {"certified", "false_safe"} of the barrier `init` pretrains, for keys (S, 2)."""
+    """Per-seed {"certified", "false_safe", "redraws"} of the barrier `init` pretrains (and draws
+    again while dead), for keys (S, 2)."""
     import jax
     import jax.numpy as jnp
 
@@ -50,11 +53,16 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
         return frac(safe), frac(unsafe)
 
     certified, false_safe = jax.device_get(rates(ts.params["barrier"]))
-    return [{"certified": float(c), "false_safe": float(f)} for c, f in zip(certified, false_safe)]
+    redraws = jax.device_get(ts.totals.barrier_redraws)
+    return [
+        {"certified": float(c), "false_safe": float(f), "redraws": int(r)}
+        for c, f, r in zip(certified, false_safe, redraws)
+    ]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     import experiments  # noqa: F401  (quiet imports)
+    from nblc_jax.certificates import DEAD_BELOW
     import envs
     from experiments.run import DEFAULT_ALGO, UsageError, _Parser, parse_set
     from nblc_jax.config import Config, ConfigError
@@ -88,11 +96,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.seeds)
     rows = check(env, config, keys, args.test_states)
+    from nblc_jax.certificates import make_certificates
+
+    horizon = make_certificates(env, config).label_horizon
     print(f"{args.env} / {args.algo}: barrier after {config.cert_pretrain_steps} pretraining steps, "
-          f"{args.test_states} test states")
+          f"labels over {horizon} backup steps, {args.test_states} test states")
     for i, r in enumerate(rows):
         flag = "  DEAD" if r["certified"] < DEAD_BELOW else ""
-        print(f"seed {i}: certified {r['certified']:.3f}  false_safe {r['false_safe']:.3f}{flag}")
+        print(f"seed {i}: certified {r['certified']:.3f}  false_safe {r['false_safe']:.3f}  "
+              f"redraws {r['redraws']}{flag}")
     dead = sum(r["certified"] < DEAD_BELOW for r in rows)
     print(f"{dead} of {len(rows)} seeds dead (certify < {DEAD_BELOW:.0%} of the safe states)")
     return 0

@@ -304,6 +304,8 @@ class Run:
                 "convergence_steps": M.convergence_steps(x, r),
                 **({"intervention_rate": M.filter_summary(_seed_slice(totals, i))["intervention_rate"]}
                    if self.config.spec.has_filter else {}),
+                **({"barrier_redraws": int(np.asarray(totals.barrier_redraws)[i])}
+                   if self.cert_source == "model" else {}),
             })
         return out
 
@@ -333,6 +335,8 @@ class Run:
                 "reward_to_constraint": summary["eval"]["reward_to_constraint"],
             }
             summary["per_seed"] = self._per_seed(ev, totals)
+            if self.cert_source == "model":
+                summary["barrier_redraws"] = [int(r) for r in np.asarray(totals.barrier_redraws).reshape(-1)]
             from experiments.plots import plot_run
 
             plot_run(self._path("curves.csv"), self._path("curves.png"), f"{self.meta['env']} / {self.config.algo}")

@@ -14,10 +14,11 @@ are those where the env's goal mask m is 1.
 Labels. The clearance label of a state is computed with the env's own model:
 
     g(s) = min over the box-corner actions a of the least constraint value along
-           `label_delay` steps of a, then `label_horizon` steps of the env's backup policy,
+           `label_delay` steps of a, then H steps of the env's backup policy,
 
 i.e. how close to a hazard the system can be forced if the filter reacts `label_delay` steps late
-and then falls back to its safe-by-construction backup (braking, for a car). Without a backup
+and then falls back to its safe-by-construction backup (braking, for a car), with
+H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its closest approach. Without a backup
 policy, g(s) is the constraint itself. "unsafe" is g < buffer and "safe" is g >= buffer +
 safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
 Labels are computed once, when a state enters a buffer, not in every gradient step.
@@ -45,6 +46,7 @@ env's dynamics; their parameter gradients are second-order and also autodiff.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import Any, Callable, NamedTuple
 
@@ -60,6 +62,7 @@ from nblc_jax.safety_layer import motion_model
 
 Array = jax.Array
 UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
+DEAD_BELOW = 0.5  # a barrier that certifies less of the model's safe states than this is dead
 
 
 class BarrierNet(nn.Module):
@@ -149,6 +152,8 @@ class Certificates(NamedTuple):
     init_buffers: Callable[[Array], CertBuffers]
     update_buffers: Callable[[CertBuffers, Array, Array], CertBuffers]
     sample_batch: Callable[..., tuple[Array, Array]]  # (key, bufs, visited=True) -> (states, g)
+    certified: Callable[[Any, Replay], Array]  # (barrier params, replay) -> certified fraction
+    label_horizon: int  # backup steps behind each label: config's floor or `backup_horizon`
 
 
 def _probe_actions(m: int) -> Array:
@@ -157,6 +162,44 @@ def _probe_actions(m: int) -> Array:
         return jnp.array(list(itertools.product([-1.0, 1.0], repeat=m)))
     eye = jnp.eye(m)
     return jnp.concatenate([eye, -eye, jnp.zeros((1, m))])
+
+
+BACKUP_SAMPLES = 256  # domain states the backup's closest approach is measured from
+BACKUP_MAX_STEPS = 100  # how long the backup is simulated for it (5 s at dt = 0.05)
+
+
+@functools.lru_cache(maxsize=16)  # per env object: a trainer, its checks and its tests share it
+def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_MAX_STEPS,
+                   tol: float = 1e-3) -> int:
+    """Steps the env's backup policy needs to make its closest approach to a hazard.
+
+    From `samples` uniform states of `env.cert_domain` (a fixed key) with constraint d > 0, the
+    backup is simulated for `max_steps` steps of `env.integrate`; per state, t* is the first
+    step at which the running minimum of d comes within `tol` of its minimum over all the steps
+    (after t*, the backup has brought the system to rest or away: d no longer falls). Returns
+    max over the states of t* (0 without a backup). A label that follows the backup for fewer
+    steps misses the closest approach of some states and calls them safer than they are. Runs
+    once, on the host, when the certificates are built.
+    """
+    backup = getattr(env, "backup_action", None)
+    if backup is None:
+        return 0
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+
+    @jax.jit
+    @jax.vmap
+    def first_closest(s):
+        def body(s, _):
+            s = env.integrate(s, backup(s))
+            return s, env.constraint(s)
+
+        _, d = jax.lax.scan(body, s, None, length=max_steps)
+        running = jax.lax.cummin(jnp.concatenate([env.constraint(s)[None], d]))
+        return jnp.argmax(running <= running[-1] + tol), env.constraint(s) > 0
+
+    t, safe = jax.device_get(first_closest(states))
+    return int(np.max(np.where(safe, t, 0)))
 
 
 def make_certificates(env, config) -> Certificates:
@@ -182,6 +225,9 @@ def make_certificates(env, config) -> Certificates:
     probes = _probe_actions(m)
     motion = motion_model(env)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
+    # label_horizon is a floor; the backup's own closest-approach time extends it (section 4 of
+    # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.
+    horizon = max(config.label_horizon, backup_horizon(env)) if backup is not None else config.label_horizon
 
     def init(key):
         kb, kl = jax.random.split(key)
@@ -220,7 +266,7 @@ def make_certificates(env, config) -> Certificates:
                 return s, env.constraint(s)
 
             s1, g1 = jax.lax.scan(probe_step, s, None, length=config.label_delay)
-            _, g2 = jax.lax.scan(backup_step, s1, None, length=config.label_horizon)
+            _, g2 = jax.lax.scan(backup_step, s1, None, length=horizon)
             return jnp.minimum(jnp.min(g1, initial=jnp.inf), jnp.min(g2))
 
         return jnp.minimum(env.constraint(s), jnp.min(jax.vmap(after_probe)(probes)))
@@ -316,9 +362,18 @@ def make_certificates(env, config) -> Certificates:
         g_vis = jnp.where(empty, g_dom[:half], g_vis)
         return jnp.concatenate([s_dom, s_vis]), jnp.concatenate([g_dom, g_vis])
 
+    def certified(params, replay):
+        """The fraction of the replay's safe-labelled states on which h > 0 (a scalar).
+
+        A barrier below DEAD_BELOW is dead: its filter would brake almost everywhere."""
+        valid = (jnp.arange(replay.states.shape[0]) < replay.size).astype(jnp.float32)
+        _, safe = split_labels(replay.clearance)
+        positive = (jax.vmap(barrier(params))(replay.states) > 0).astype(jnp.float32)
+        return _masked_mean(positive, safe * valid)
+
     return Certificates(
         init, barrier, lyapunov, clearance, labels, barrier_loss, lyapunov_loss,
-        init_buffers, update_buffers, sample_batch,
+        init_buffers, update_buffers, sample_batch, certified, horizon,
     )
 
 

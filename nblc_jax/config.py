@@ -42,6 +42,8 @@ class Config:
     num_minibatches: int = 8
     num_epochs: int = 4
     learning_rate: float = 3e-4
+    # the PPO learning rate falls linearly to this fraction of itself over training (1: constant)
+    lr_end_fraction: float = 1.0
     max_grad_norm: float = 0.5
     gamma: float = 0.99
     gae_lambda: float = 0.95
@@ -88,8 +90,13 @@ class Config:
     barrier_dot_eps: float = 0.0  # margin in the derivative hinge
     barrier_buffer: float = 0.1  # states with constraint < buffer are labelled unsafe
     barrier_safe_margin: float = 0.05  # states with g >= buffer + this are labelled safe
-    label_horizon: int = 10  # steps of the env's backup policy behind each label
+    # steps of the env's backup policy behind each label: a floor, raised to the backup's own
+    # closest-approach time (`certificates.backup_horizon`); the cost labels' horizon as given
+    label_horizon: int = 10
     label_delay: int = 1  # steps of worst-case action before the backup takes over
+    # experience labels: the policy's own (mean) action as one more probe (measured, not the
+    # default: docs/dev-notes.md)
+    feedback_probe: bool = False
     lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
 
     # ------------------------------------------------------------ validation
@@ -147,7 +154,7 @@ class Config:
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 0")
-        for name in ("gamma", "gae_lambda", "lyap_warmup"):
+        for name in ("gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")
         if self.batch_size % self.num_minibatches:

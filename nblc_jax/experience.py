@@ -22,7 +22,9 @@ Labels, from the cost alone, of two kinds:
     steps-to-cost count also marks "danger" transitions (a cost within H steps), which get a
     buffer of their own so that rare unsafe states are not forgotten;
   * of the simulator (`probe_rollouts`), for each stored state x_t: each probe action a_j (the
-    box corners and 0) held for H steps through env.step, with the cost each step reports.
+    box corners and 0) held for H steps through env.step, with the cost each step reports
+    (and, with `feedback_probe`, off by default, one more probe that acts by the policy's own
+    mean action at every step, since no constant action holds an unstable system).
     If some probe stays cost-free, x_t is safe; if every probe meets a cost, x_t is unsafe unless
     its own executed trajectory proved it safe. This is the braking distance, learned from what
     the simulator says about the cost, where the model-labelled source reads it off an analytic
@@ -68,7 +70,6 @@ UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boun
 FAR = 1e9  # "no cost ahead" in step counts
 NORM_CLIP = 10.0
 EXPLORE_FRACTION = 0.25  # of the uniformly drawn rows whose probe end states are labelled too
-EXPLORE_REACH = 1  # how far those states lie from the visited ones, in probe horizons
 
 
 def state_cost(state) -> Array:
@@ -80,27 +81,33 @@ def state_cost(state) -> Array:
     return jnp.zeros_like(state.reward)
 
 
-def probe_rollouts(step, observe, x, probes: Array, horizon: int):
-    """Each probe action held for `horizon` steps of the env from state x, through `step`.
+def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None):
+    """Each probe action held for `horizon` steps of the env from state x, through `step`; with
+    `policy` (one env state -> action), one more probe that acts by it at every step: a feedback
+    probe, which can hold an unstable system (no constant action balances a pole) and follows the
+    path the policy means to take.
 
     Returns (o'_j (J, n), the observation after the first step of each probe; escapes_j (J,),
     1 where the probe meets no cost before the horizon or before its episode terminates;
-    the J end states, a pytree of leading axis J).
+    the J end states, a pytree of leading axis J), J = len(probes) (+ 1 with a policy).
     """
-    def one(a):
+    def run(action):
         def body(carry, _):
             state, hit, over = carry
-            state = step(state, a)
+            state = step(state, action(state))
             hit = hit | ((state_cost(state) > 0) & ~over)
             over = over | (state.done > 0)
             return (state, hit, over), None
 
-        first = step(x, a)
+        first = step(x, action(x))
         hit0 = state_cost(first) > 0
         (end, hit, _), _ = jax.lax.scan(body, (first, hit0, first.done > 0), None, length=horizon - 1)
         return observe(first), 1.0 - hit.astype(jnp.float32), end
 
-    return jax.vmap(one)(probes)
+    out = jax.vmap(lambda a: run(lambda _: a))(probes)
+    if policy is None:
+        return out
+    return jax.tree.map(lambda c, f: jnp.concatenate([c, f[None]]), out, run(policy))
 
 
 def cost_labels(cost_t: Array, term_t: Array, done_t: Array, horizon: int) -> tuple[Array, Array, Array]:
@@ -252,7 +259,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
     reset_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     n = int(jax.eval_shape(observe, reset_shape).shape[0])
     probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
-    J = probes.shape[0]
+    J = probes.shape[0] + int(config.feedback_probe)
     lam = discrete_rate(env, config)
     eps = config.barrier_eps
     net = BarrierNet(config.cert_hidden, "tanh")
@@ -270,35 +277,35 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         empty = transition_replay_init(config.replay_size, n, J)
         return ExperienceBuffers(empty, empty, stats, jnp.zeros(()))
 
-    def lookahead(x):
+    def lookahead(x, policy):
         """(o(step(x, a_j)) (J, n), escapes_j (J,), end states) of the probes; the step is pure:
         x is untouched."""
-        return probe_rollouts(env.step, observe, x, probes, config.label_horizon)
+        policy = policy if config.feedback_probe else None
+        return probe_rollouts(env.step, observe, x, probes, config.label_horizon, policy)
 
-    def explore_rows(key, ends):
+    def explore_rows(key, ends, policy):
         """Labelled rows at states the rollouts never visited: for each row, the end state of one
         of its probes (drawn at random), itself labelled by its own probes. This reaches H steps
         beyond the visited states, where a barrier learned from visits alone has no evidence."""
         k = jax.tree.leaves(ends)[0].shape[0]
         j = jax.random.randint(key, (k,), 0, J)
         x = jax.tree.map(lambda v: v[jnp.arange(k), j], ends)
-        if EXPLORE_REACH > 1:  # hold the same probe on, to reach farther from the visits
-            hold = lambda x, a: jax.lax.fori_loop(  # noqa: E731
-                0, (EXPLORE_REACH - 1) * config.label_horizon, lambda _, x: env.step(x, a), x)
-            x = jax.vmap(hold)(x, probes[j])
-        probe_obs, escapes, _ = jax.vmap(lookahead)(x)
+        probe_obs, escapes, _ = jax.vmap(lambda x: lookahead(x, policy))(x)
         safe = jnp.max(escapes, axis=-1)
         return {
             "obs": jax.vmap(observe)(x), "next_obs": probe_obs[:, -1], "probe_obs": probe_obs,
             "unsafe_next": jnp.zeros(k), "unsafe": 1.0 - safe, "safe": safe,
         }
 
-    def update_buffers(bufs, key, flat, perm):
+    def update_buffers(bufs, key, flat, perm, policy=None):
         """Stores this rollout's danger transitions and a uniform draw of the others.
 
         flat: the rollout flattened to (T E, ...): env_state (the states x_t), s (o_t), s_next,
         a_exec, cost, safe, danger. perm: a permutation of T E (the first epoch's shuffle).
+        policy: one env state -> action, the feedback probe (needed when `feedback_probe`).
         """
+        if config.feedback_probe and policy is None:
+            raise ValueError("feedback_probe needs the policy: update_buffers(..., policy=fn)")
         k_pick, k_explore = jax.random.split(key)
         # Danger transitions first (up to n_new, random among them), as rows under a mask.
         score = flat["danger"] + 0.5 * jax.random.uniform(k_pick, flat["danger"].shape)
@@ -307,7 +314,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
 
         def rows(idx):
             x = jax.tree.map(lambda v: v[idx], flat["env_state"])
-            probe_obs, escapes, ends = jax.vmap(lookahead)(x)
+            probe_obs, escapes, ends = jax.vmap(lambda x: lookahead(x, policy))(x)
             escapes = jnp.max(escapes, axis=-1)
             safe = jnp.maximum(flat["safe"][idx], escapes)
             return {
@@ -322,7 +329,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         danger_rows, _ = rows(danger_idx)
         any_rows, ends = rows(any_idx)
         n_explore = max(1, int(EXPLORE_FRACTION * n_new))
-        explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends))
+        explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends), policy)
         danger = transition_replay_add(bufs.danger, danger_rows, flat["danger"][danger_idx])
         any_ = transition_replay_add(bufs.any, any_rows, jnp.ones(n_new))
         any_ = transition_replay_add(any_, explored, jnp.ones(n_explore))

@@ -121,7 +121,10 @@ def cbf_project(
     Args:
       h: barrier, s (n,) -> scalar; the safe set is h > 0.
       dynamics: continuous-time f, (s (n,), a (m,)) -> ds/dt (n,).
-      s: state (n,). a_nom: proposed action (m,).
+      s: state (n,). a_nom: proposed action (m,), inside the box or not: the projection is
+        from a_nom as given (so for a proposal outside the box it is the nearest certified
+        action, not the nearest to its clipped copy); the linearisation point, mode="reject" and
+        the info use clip(a_nom), the action the env would execute unfiltered.
       alpha: class-K gain. a_low, a_high: action box (m,).
       V, c, s_goal, goal_mask: Lyapunov function s -> scalar, decrease rate, goal state (n,),
         and the goal coordinates (n,) of 0/1 (default all ones).
@@ -135,11 +138,11 @@ def cbf_project(
         dt, linearised in a and re-solved `iters` times.
 
     Returns:
-      (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != a_nom), feasible,
-      correction |a_safe - a_nom|, barrier_margin (the barrier condition at a_safe, less margin),
+      (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != clip(a_nom)),
+      feasible, correction |a_safe - clip(a_nom)|, barrier_margin (the barrier condition at a_safe, less margin),
       barrier_value h(s), lyapunov_slack (the soft constraint's violation at a_safe, 0 without V).
     """
-    a_nom = jnp.clip(a_nom, a_low, a_high)
+    a_given, a_nom = a_nom, jnp.clip(a_nom, a_low, a_high)
     h_s, barrier_rate = condition_in_action(h, dynamics, s, alpha, step, dt)
     barrier_condition = lambda a: barrier_rate(a) - margin  # noqa: E731
 
@@ -164,10 +167,10 @@ def cbf_project(
         for _ in range(iters):
             b0, gb = linearize_condition(barrier_condition, a)
             if lyap_condition is None:
-                a, _, feasible = project_halfspace_box(a_nom, gb, -b0, a_low, a_high)
+                a, _, feasible = project_halfspace_box(a_given, gb, -b0, a_low, a_high)
             else:
                 r, q = _unit_halfspace(*linearize_condition(lyap_condition, a))
-                a, _, feasible = project_soft(a_nom, q, r, slack_penalty, a_low, a_high, gb, -b0)
+                a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high, gb, -b0)
         a = jnp.where(feasible, a, fallback(gb))
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
@@ -208,15 +211,15 @@ def clf_project(
 
     Returns (a_safe, info) with the keys of `cbf_project`; barrier entries are 0.
     """
-    a_nom = jnp.clip(a_nom, a_low, a_high)
+    a_given, a_nom = a_nom, jnp.clip(a_nom, a_low, a_high)
     cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step, dt)
     a, feasible = a_nom, jnp.array(True)
     for _ in range(iters):
         r, q = _unit_halfspace(*linearize_condition(cond, a))
         if slack_penalty is None:
-            a, _, feasible = project_halfspace_box(a_nom, -q, r, a_low, a_high)
+            a, _, feasible = project_halfspace_box(a_given, -q, r, a_low, a_high)
         else:
-            a, _, feasible = project_soft(a_nom, q, r, slack_penalty, a_low, a_high)
+            a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high)
     info = _info(a, a_nom, feasible, jnp.zeros(()))
     info["barrier_value"] = jnp.zeros(())
     info["lyapunov_slack"] = jnp.maximum(0.0, cond(a))

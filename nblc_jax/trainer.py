@@ -34,7 +34,7 @@ from flax import struct
 from jax.sharding import Mesh
 
 from nblc_jax import losses
-from nblc_jax.certificates import CertBuffers, make_certificates
+from nblc_jax.certificates import DEAD_BELOW, CertBuffers, make_certificates
 from nblc_jax.experience import (
     ExperienceBuffers, cert_source, cost_labels, make_experience_certificates, state_cost,
 )
@@ -49,6 +49,7 @@ Array = jax.Array
 FILTER_KEYS = ("intervened", "feasible", "correction", "barrier_margin")  # the info the trainer keeps
 EVAL_STREAM = 0x5EED
 CERT_KEYS = ("barrier", "lyapunov")
+MAX_REDRAWS = 3  # new draws of a pretrained barrier that comes out dead (`pretrain_alive`)
 
 
 # ---------------------------------------------------------------------------- state pytrees
@@ -75,6 +76,7 @@ class Totals:
     interventions: Array
     infeasible: Array
     correction_sum: Array
+    barrier_redraws: Array  # dead pretrained barriers drawn again at init (`MAX_REDRAWS`)
 
 
 @struct.dataclass
@@ -253,6 +255,15 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0, None))(params, s, a_nom, s_goal, on)
         return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
 
+    def mean_action(ts: TrainState) -> Callable[[State], Array]:
+        """The policy's deterministic action on one env state: the experience labels' feedback
+        probe."""
+        def act_one(state):
+            mean, _ = policy_net.apply(ts.params["policy"], norm(ts.obs_stats, state.obs))
+            return jnp.clip(mean, -1.0, 1.0)
+
+        return act_one
+
     # ------------------------------------------------------------------ rollout
     def collect(ts: TrainState, key: Array) -> tuple[EnvCarry, Transition]:
         """`unroll_length` steps of all envs with auto-reset to fresh, per-rollout reset states.
@@ -371,7 +382,13 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         clip = optax.multi_transform({k: optax.clip_by_global_norm(max_norm) for k in names}, labels)
         return optax.chain(clip, optax.adam(lr, eps=eps))
 
-    ppo_tx = clipped_adam(("policy", "value", "cost_value"), config.max_grad_norm, config.learning_rate, 1e-5)
+    ppo_lr = config.learning_rate
+    if config.lr_end_fraction != 1.0:  # a linear decay over every PPO step of training
+        ppo_lr = optax.linear_schedule(
+            config.learning_rate, config.learning_rate * config.lr_end_fraction,
+            config.num_iterations * config.num_epochs * config.num_minibatches,
+        )
+    ppo_tx = clipped_adam(("policy", "value", "cost_value"), config.max_grad_norm, ppo_lr, 1e-5)
     cert_tx = clipped_adam(CERT_KEYS, 10.0, config.cert_lr, 1e-8)
 
     def split(params):
@@ -419,6 +436,35 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         )
         return {**params, "barrier": p}
 
+    def pretrain_alive(params, key, bufs):
+        """Pretrains the barrier, and while it is dead (it certifies less than DEAD_BELOW of the
+        domain buffer's safe-labelled states) draws it again from a new key and pretrains that,
+        at most MAX_REDRAWS times; of the draws, the one that certifies most is kept. Returns
+        (params, redraws (int32)). A barrier alive at the first draw is the one
+        `pretrain_certificates` gives; vmapped seeds redraw each on its own.
+        """
+        first = params["barrier"]
+
+        def attempt(carry):
+            best, best_frac, n = carry
+            k_new, k_pre = jax.random.split(jax.random.fold_in(key, n))
+            start = jax.tree.map(
+                lambda a, b: jnp.where(n == 0, a, b), first, certs.init(k_new)["barrier"]
+            )
+            p = pretrain_certificates({"barrier": start}, jnp.where(n == 0, key, k_pre), bufs)["barrier"]
+            frac = certs.certified(p, bufs.domain)
+            better = frac > best_frac
+            best = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best)
+            return best, jnp.maximum(frac, best_frac), n + 1
+
+        def again(carry):
+            _, frac, n = carry
+            return (n == 0) | ((frac < DEAD_BELOW) & (n <= MAX_REDRAWS))
+
+        init_carry = (first, jnp.asarray(-1.0), jnp.zeros((), jnp.int32))
+        p, _, n = jax.lax.while_loop(again, attempt, init_carry)
+        return {**params, "barrier": p}, n - 1
+
     def init(key: Array) -> TrainState:
         k_pi, k_v, k_vc, k_cert, k_env, k_pre, k_buf, key = jax.random.split(key, 8)
         dummy = jnp.zeros(obs_size)
@@ -426,7 +472,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         if spec.lagrangian:
             params["cost_value"] = value_net.init(k_vc, dummy)
         env_state = shard(jax.vmap(env.reset)(jax.random.split(k_env, E)), E)
-        bufs = None
+        bufs, redraws = None, jnp.zeros((), jnp.int32)
         if experience:
             params["barrier"] = xcerts.init(k_cert)
             bufs = xcerts.init_buffers(observe(env_state))
@@ -435,7 +481,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             if spec.learns_barrier:
                 params["barrier"] = cert_params["barrier"]
                 bufs = certs.init_buffers(k_buf)
-                params = pretrain_certificates(params, k_pre, bufs)
+                params, redraws = pretrain_alive(params, k_pre, bufs)
             if spec.learns_lyapunov:
                 params["lyapunov"] = cert_params["lyapunov"]
         zeros_f, zeros_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
@@ -452,7 +498,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             lagrange=lagrange,
             key=key,
             iteration=zeros_i,
-            totals=Totals(*(zeros_i,) * 3, zeros_f, zeros_f, zeros_i, zeros_i, zeros_i, zeros_f),
+            totals=Totals(
+                env_steps=zeros_i, cost_steps=zeros_i, episodes=zeros_i, return_sum=zeros_f,
+                episode_cost_sum=zeros_f, reached=zeros_i, interventions=zeros_i,
+                infeasible=zeros_i, correction_sum=zeros_f, barrier_redraws=redraws,
+            ),
             loss_metrics={},
         )
         # Give the metrics dict its final structure so that scans see a fixed carry.
@@ -511,7 +561,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
                 "a_exec": flat["a_exec"], "cost": traj.cost.reshape(T * E),
                 "safe": safe.reshape(T * E), "danger": danger.reshape(T * E),
             }
-            bufs = xcerts.update_buffers(bufs, k_rep, rollout, perms[0])
+            bufs = xcerts.update_buffers(bufs, k_rep, rollout, perms[0], policy=mean_action(ts))
         elif bufs is not None:
             # The first epoch's shuffle also picks the visited states that join the barrier's
             # buffer: a uniform draw without replacement, at no cost of its own (a shuffle of
@@ -576,6 +626,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             interventions=totals.interventions + jnp.sum(info["intervened"]).astype(jnp.int32),
             infeasible=totals.infeasible + jnp.sum(1.0 - info["feasible"]).astype(jnp.int32),
             correction_sum=totals.correction_sum + jnp.sum(info["correction"]),
+            barrier_redraws=totals.barrier_redraws,
         )
         return TrainState(
             params=params,

@@ -151,3 +151,63 @@ def test_pretrained_barrier_certifies_the_clear_states():
     (row,) = check(env, config, jax.random.split(jax.random.PRNGKey(10), 10)[1:2], 2048)
     assert row["certified"] > 0.9
     assert row["false_safe"] < 0.05
+
+
+def test_a_dead_barrier_is_drawn_again():
+    """The trainer's init measures what the pretrained barrier certifies of its domain buffer's
+    safe states and draws a dead one (< DEAD_BELOW) again, seeds vmapped each on its own. Without
+    pretraining about half of the random barriers are dead; after init every seed is alive or
+    has used all its redraws, and the count is in the totals."""
+    from conftest import tiny_config
+    from nblc_jax.certificates import DEAD_BELOW
+    from nblc_jax.trainer import MAX_REDRAWS, SEED_AXES, make_trainer
+
+    env = Unicycle()
+    config = tiny_config(algo="nblc", cert_pretrain_steps=0)
+    trainer = make_trainer(config, env)
+    ts = jax.jit(jax.vmap(trainer.init, out_axes=SEED_AXES))(jax.random.split(jax.random.PRNGKey(0), 8))
+    certs = make_certificates(env, config)
+    certified = np.asarray(jax.vmap(certs.certified)(ts.params["barrier"], ts.cert_buffers.domain))
+    redraws = np.asarray(ts.totals.barrier_redraws)
+    first = jax.vmap(lambda k: certs.init(jax.random.split(k, 8)[3])["barrier"])(
+        jax.random.split(jax.random.PRNGKey(0), 8))
+    first_certified = np.asarray(jax.vmap(certs.certified)(first, ts.cert_buffers.domain))
+    assert np.all((redraws > 0) == (first_certified < DEAD_BELOW))  # redrawn exactly when dead
+    assert redraws.sum() > 0 and np.all(redraws <= MAX_REDRAWS)
+    assert np.all((certified >= DEAD_BELOW) | (redraws == MAX_REDRAWS))
+
+
+class _BrakingMass:
+    """x' = v, v' = a, braking at 1 m/s^2 (dt 0.1) toward a wall at x = 5: from |v| <= 1 the
+    backup stops within 10 steps, after which the clearance 5 - x stops falling."""
+
+    dt = 0.1
+    cert_domain = (jnp.array([-1.0, -1.0]), jnp.array([1.0, 1.0]))
+
+    def integrate(self, s, a):
+        v = s[1] + self.dt * a[0]
+        return jnp.array([s[0] + self.dt * 0.5 * (s[1] + v), v])
+
+    def backup_action(self, s):
+        return jnp.array([-jnp.clip(s[1] / self.dt, -1.0, 1.0)])  # brake, exactly to rest
+
+    def constraint(self, s):
+        return 5.0 - s[0]
+
+
+def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
+    from nblc_jax.certificates import backup_horizon
+
+    assert 9 <= backup_horizon(_BrakingMass()) <= 10
+    # On the unicycle, labels that follow the backup for the derived horizon H agree with labels
+    # that follow it for the whole 100 simulated steps.
+    from conftest import tiny_config
+
+    env = Unicycle()
+    H = backup_horizon(env)
+    assert 0 < H < 100
+    states = jax.random.uniform(jax.random.PRNGKey(1), (256, 4), minval=env.cert_domain[0], maxval=env.cert_domain[1])
+    short = make_certificates(env, tiny_config(algo="nblc", label_horizon=1))  # H is the floor's max
+    long = make_certificates(env, tiny_config(algo="nblc", label_horizon=100))
+    assert short.label_horizon == H and long.label_horizon == 100
+    np.testing.assert_allclose(short.clearance(states), long.clearance(states), atol=2e-3)

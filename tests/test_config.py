@@ -15,6 +15,8 @@ from nblc_jax.config import Config, ConfigError
         ({"num_envs": 2.5}, "num_envs=2.5: expected int"),
         ({"learning_rate": -1.0}, "learning_rate=-1.0: must be > 0"),
         ({"gamma": 1.5}, "gamma=1.5: must be in"),
+        ({"lr_end_fraction": -0.1}, "lr_end_fraction=-0.1: must be in"),
+        ({"feedback_probe": 1}, "feedback_probe=1: expected bool"),
         ({"normalize_observations": "yes"}, "expected bool"),
         ({"policy_hidden": [64, 0]}, "non-empty tuple of positive ints"),
         ({"clip_eps": float("nan")}, "clip_eps=nan: expected float"),

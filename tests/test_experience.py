@@ -13,8 +13,8 @@ from conftest import tiny_config
 import envs
 from nblc_jax.certificates import BarrierNet
 from nblc_jax.experience import (
-    FAR, cert_source, cost_labels, make_experience_certificates, transition_replay_add,
-    transition_replay_init,
+    FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts,
+    transition_replay_add, transition_replay_init,
 )
 from nblc_jax.filter import step_project
 from nblc_jax.trainer import make_train, make_trainer
@@ -51,6 +51,27 @@ def test_masked_replay_add_writes_the_masked_rows_in_order_and_wraps():
     rep = transition_replay_add(rep, rows([4, 5, 6]), jnp.array([1, 1, 1]))
     assert int(rep.size) == 4 and int(rep.ptr) == 1
     np.testing.assert_array_equal(rep.obs[:, 0], [6, 3, 4, 5])
+
+
+def test_the_feedback_probe_certifies_what_no_constant_action_can():
+    """An unstable scalar system x' = x + 0.1 (x + a), cost when |x| > 1: from x = 0.5 every
+    constant probe (a = -1, 0, 1) leaves [-1, 1] within 20 steps, and the feedback probe
+    a = clip(-2 x) (x' = 0.9 x) never does. The step is pure: x is untouched."""
+    def step(state, a):
+        x = state.obs + 0.1 * (state.obs + a)
+        return state.replace(obs=x, info={"cost": (jnp.abs(x[0]) > 1).astype(jnp.float32)})
+
+    x0 = State(None, jnp.array([0.5]), jnp.zeros(()), jnp.zeros(()), {}, {"cost": jnp.zeros(())})
+    probes = jnp.array([[-1.0], [0.0], [1.0]])
+    policy = lambda state: jnp.clip(-2.0 * state.obs, -1.0, 1.0)  # noqa: E731
+    run = jax.jit(lambda x: probe_rollouts(step, lambda s: s.obs, x, probes, 20, policy))
+    first, escapes, ends = run(x0)
+    np.testing.assert_array_equal(escapes, [0, 0, 0, 1])
+    np.testing.assert_allclose(first[:, 0], [0.45, 0.55, 0.65, 0.45], rtol=1e-6)
+    assert float(ends.obs[3, 0]) == pytest.approx(0.5 * 0.9**20, rel=1e-4)
+    assert float(x0.obs[0]) == 0.5
+    without = probe_rollouts(step, lambda s: s.obs, x0, probes, 20)[1]  # constant probes only
+    np.testing.assert_array_equal(without, [0, 0, 0])
 
 
 def _random_barrier(obs_size, seed):
@@ -154,7 +175,7 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "model")
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
     # a task's certificate settings are the model source's: cost-only keeps its episode only
-    assert "label_horizon" in envs.default_overrides("quadrotor")
+    assert "barrier_buffer" in envs.default_overrides("quadrotor")
     assert envs.default_overrides("quadrotor", cost_only=True) == {"episode_length": 200}
 
 

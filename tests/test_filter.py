@@ -123,6 +123,14 @@ def test_soft_projection_matches_generic_solver(variant, seed):
     np.testing.assert_allclose(a, ref.x, atol=3e-3)
 
 
+# Jitted once for every example (op by op, the search's 24 rounds dominate the suite's time).
+_SOFT_2D = jax.jit(projection._project_soft_2d)
+_SOFT_SEARCH = {
+    False: jax.jit(projection._project_soft_bisection),
+    True: jax.jit(lambda x, q, r, p, low, high, g, b: projection._project_soft_bisection(x, q, r, p, low, high, None, None)),
+}
+
+
 @HYP
 @given(st.integers(0, 10_000))
 def test_soft_projection_closed_form_equals_search(seed):
@@ -136,8 +144,8 @@ def test_soft_projection_closed_form_equals_search(seed):
     b, r, p = jnp.float32(rng.normal() * 1.5), jnp.float32(rng.normal()), jnp.float32(rng.uniform(0, 5))
     no_halfspace = (jnp.zeros(2), jnp.float32(0.0))  # 0 . a >= 0 holds everywhere
     for hard, as_2d in (((g, b), (g, b)), ((None, None), no_halfspace)):
-        closed = projection._project_soft_2d(x, q, r, p, LOW, HIGH, *as_2d)
-        search = projection._project_soft_bisection(x, q, r, p, LOW, HIGH, *hard)
+        closed = _SOFT_2D(x, q, r, p, LOW, HIGH, *as_2d)
+        search = _SOFT_SEARCH[hard[0] is None](x, q, r, p, LOW, HIGH, *hard)
         assert bool(closed[2]) == bool(search[2])
         np.testing.assert_allclose(closed[0], search[0], atol=2e-5)
         np.testing.assert_allclose(closed[1], search[1], atol=2e-5)
@@ -148,10 +156,12 @@ def test_soft_projection_closed_form_equals_search(seed):
 @HYP
 @given(st.integers(0, 10_000), st.integers(0, 3))
 def test_cbf_project_is_safe_minimal_and_boxed(variant, seed, net_seed):
+    """Proposals inside and outside the box: the projection is from the proposal as given."""
     rng = np.random.default_rng(seed)
     h = random_barrier(net_seed)
     s = random_state(rng)
-    a_nom = jnp.asarray(rng.uniform(-1, 1, 2), jnp.float32)
+    a_nom = jnp.asarray(rng.uniform(-1, 1, 2) * rng.choice([1.0, 2.0]), jnp.float32)
+    a_clip = np.clip(np.asarray(a_nom), -1, 1)
     a, info = barrier_filter(variant, net_seed)(s, a_nom)
     a = np.asarray(a)
     assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1 + 1e-6)
@@ -166,10 +176,10 @@ def test_cbf_project_is_safe_minimal_and_boxed(variant, seed, net_seed):
         assert cond(a) >= -1e-4
         ref = scipy_projection(np.asarray(a_nom), gc, -c0, -np.ones(2), np.ones(2))
         np.testing.assert_allclose(a, ref.x, atol=2e-3)
-    if cond(np.asarray(a_nom)) >= 0:
-        np.testing.assert_allclose(a, np.asarray(a_nom), atol=1e-6)
+    if cond(a_clip) >= 0:  # the box point nearest the proposal is certified: it is the answer
+        np.testing.assert_allclose(a, a_clip, atol=1e-6)
         assert float(info["intervened"]) == 0.0
-    assert float(info["correction"]) == pytest.approx(np.linalg.norm(a - np.asarray(a_nom)), abs=1e-5)
+    assert float(info["correction"]) == pytest.approx(np.linalg.norm(a - a_clip), abs=1e-5)
 
 
 def test_cbf_project_falls_back_to_the_backup_when_infeasible():

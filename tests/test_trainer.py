@@ -143,3 +143,25 @@ def test_ppo_learns_the_unicycle():
     _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
     ret = np.asarray(m["eval"]["return"]).mean(-1)
     assert ret[-1] >= ret[0] + 3.0, ret
+
+
+def test_an_annealed_learning_rate_falls_linearly_to_its_end_fraction():
+    """lr_end_fraction=0: the PPO step size falls linearly over every PPO step of training, so
+    the policy moves less in each iteration; it is a schedule inside the optimiser state, so a
+    resumed run continues it."""
+    cfg = tiny_config(algo="ppo", lr_end_fraction=0.0, num_evals=1, total_env_steps=32 * 16 * 8)
+    tr = make_trainer(cfg, ENV)
+    step = jax.jit(tr.iteration)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    moves = []
+    for _ in range(cfg.num_iterations):
+        new = step(ts)
+        moves.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                         zip(jax.tree.leaves(new.params["policy"]), jax.tree.leaves(ts.params["policy"]))))
+        ts = new
+    # Adam's steps are about lr * sign(g): the largest move tracks the schedule's mean lr.
+    updates = cfg.num_epochs * cfg.num_minibatches
+    total = cfg.num_iterations * updates
+    mean_lr = [cfg.learning_rate * (1 - (i * updates + (updates - 1) / 2) / total) for i in range(cfg.num_iterations)]
+    assert moves[-1] < 0.25 * moves[0]
+    np.testing.assert_allclose(np.array(moves) / moves[0], np.array(mean_lr) / mean_lr[0], rtol=0.5)
