@@ -15,15 +15,14 @@ with the env's model (`certificates.labels`) and prints, per seed:
 A seed that certifies less than half of its safe states is marked DEAD: its filter would fall
 back to the backup action almost everywhere. `init` itself checks this on its domain buffer and
 draws a dead barrier again (at most `trainer.MAX_REDRAWS` times), so a DEAD seed here is one that
-stayed dead after every redraw, or one that the test states judge differently. Exit codes: 0 (also with dead seeds: this reports),
-2 bad input.
+stayed dead after every redraw, or one that the test states judge differently. Exit codes: 0
+(also with dead seeds: this reports), 2 bad input.
 """
 
 from __future__ import annotations
 
 import sys
 from typing import Sequence
-
 
 
 def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
@@ -62,9 +61,9 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     import experiments  # noqa: F401  (quiet imports)
-    from nblc_jax.certificates import DEAD_BELOW
     import envs
     from experiments.run import DEFAULT_ALGO, UsageError, _Parser, parse_set
+    from nblc_jax.certificates import DEAD_BELOW, make_certificates
     from nblc_jax.config import Config, ConfigError
 
     p = _Parser(prog="python -m experiments.certcheck", description=__doc__.split("\n\n")[0])
@@ -96,8 +95,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.seeds)
     rows = check(env, config, keys, args.test_states)
-    from nblc_jax.certificates import make_certificates
-
     horizon = make_certificates(env, config).label_horizon
     print(f"{args.env} / {args.algo}: barrier after {config.cert_pretrain_steps} pretraining steps, "
           f"labels over {horizon} backup steps, {args.test_states} test states")

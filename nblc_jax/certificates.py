@@ -18,8 +18,8 @@ Labels. The clearance label of a state is computed with the env's own model:
 
 i.e. how close to a hazard the system can be forced if the filter reacts `label_delay` steps late
 and then falls back to its safe-by-construction backup (braking, for a car), with
-H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its closest approach. Without a backup
-policy, g(s) is the constraint itself. "unsafe" is g < buffer and "safe" is g >= buffer +
+H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its closest approach.
+Without a backup policy, g(s) is the constraint itself. "unsafe" is g < buffer and "safe" is g >= buffer +
 safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
 Labels are computed once, when a state enters a buffer, not in every gradient step.
 
@@ -227,7 +227,7 @@ def make_certificates(env, config) -> Certificates:
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
     # label_horizon is a floor; the backup's own closest-approach time extends it (section 4 of
     # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.
-    horizon = max(config.label_horizon, backup_horizon(env)) if backup is not None else config.label_horizon
+    horizon = max(config.label_horizon, backup_horizon(env))
 
     def init(key):
         kb, kl = jax.random.split(key)

@@ -139,7 +139,8 @@ def cbf_project(
 
     Returns:
       (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != clip(a_nom)),
-      feasible, correction |a_safe - clip(a_nom)|, barrier_margin (the barrier condition at a_safe, less margin),
+      feasible, correction |a_safe - clip(a_nom)|, barrier_margin (the barrier condition at
+      a_safe, less margin),
       barrier_value h(s), lyapunov_slack (the soft constraint's violation at a_safe, 0 without V).
     """
     a_given, a_nom = a_nom, jnp.clip(a_nom, a_low, a_high)

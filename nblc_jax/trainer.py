@@ -451,7 +451,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             start = jax.tree.map(
                 lambda a, b: jnp.where(n == 0, a, b), first, certs.init(k_new)["barrier"]
             )
-            p = pretrain_certificates({"barrier": start}, jnp.where(n == 0, key, k_pre), bufs)["barrier"]
+            k = jnp.where(n == 0, key, k_pre)  # the first draw pretrains as it always did
+            p = pretrain_certificates({"barrier": start}, k, bufs)["barrier"]
             frac = certs.certified(p, bufs.domain)
             better = frac > best_frac
             best = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best)
