@@ -69,7 +69,7 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
 def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     """(env, config, run metadata) from the parsed arguments; raises on bad input."""
     import envs
-    from nblc_jax.config import Config, ConfigError, load_json_object
+    from nblc_jax.config import Config, load_json_object
 
     if args.resume:
         meta_path = os.path.join(args.resume, "run.json")

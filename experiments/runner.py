@@ -10,7 +10,6 @@ checkpoint with bit-identical results on CPU.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import functools
 import json
 import os

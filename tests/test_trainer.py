@@ -3,7 +3,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from conftest import tiny_config
 
 from envs.unicycle import Unicycle
