@@ -87,8 +87,8 @@ class Run:
         """Compiles init, one chunk and one evaluation concurrently (XLA compiles outside the GIL).
 
         The chunk and the evaluation are lowered from the abstract training state, so none of
-        them waits for another. On several devices that state carries the shardings init
-        gives it, so init compiles first.
+        them waits for another. On several devices every program's state is pinned to one
+        placement (`sharding.seed_shardings`), so a chunk's output is its next input.
         """
         from concurrent.futures import ThreadPoolExecutor
 
@@ -97,19 +97,24 @@ class Run:
         init = vmap(tr.init, out_axes=SEED_AXES)
         abstract = jax.eval_shape(init, keys)
         t0 = time.perf_counter()
-        compiled = {}
+        pin = {"init": {}, "chunk": {}, "evaluate": {}}
         if self.mesh.size > 1:
-            compiled["init"] = jit(init).lower(keys).compile()
+            state = sharding.seed_shardings(abstract, SEED_AXES, self.mesh)
+            split = sharding.seed_shardings(keys, 0, self.mesh)
             abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                                    abstract, compiled["init"].output_shardings)
+                                    abstract, state)
+            pin = {"init": {"out_shardings": state},
+                   "chunk": {"in_shardings": (state,), "out_shardings": (state, split)},
+                   "evaluate": {"in_shardings": (state, split)}}
         jobs = {
             "init": (init, (keys,)),
             "chunk": (vmap(tr.run_chunk, in_axes=(SEED_AXES,), out_axes=(SEED_AXES, 0)), (abstract,)),
             "evaluate": (vmap(tr.evaluate, in_axes=(SEED_AXES, 0)), (abstract, keys)),
         }
-        jobs = {k: v for k, v in jobs.items() if k not in compiled}
+        compiled = {}
         with ThreadPoolExecutor(len(jobs)) as pool:
-            futures = {k: pool.submit(lambda f, a: jit(f).lower(*a).compile(), f, a) for k, (f, a) in jobs.items()}
+            futures = {k: pool.submit(lambda k, f, a: jit(f, **pin[k]).lower(*a).compile(), k, f, a)
+                       for k, (f, a) in jobs.items()}
             compiled.update({k: fut.result() for k, fut in futures.items()})
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled
@@ -117,6 +122,8 @@ class Run:
     def _evaluate(self, ts, stream: int):
         """Per-episode arrays (seeds, episodes) from the compiled evaluation, keys from `stream`."""
         keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(ts.key)
+        if self.mesh.size > 1:
+            keys = sharding.shard_seeds(keys, self.mesh)
         return jax.device_get(self.programs["evaluate"](ts, keys))
 
     # ------------------------------------------------------------------ rows

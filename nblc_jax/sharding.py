@@ -83,3 +83,19 @@ def seed_vmap(fn, mesh: Mesh | None, in_axes: Any = 0, out_axes: Any = 0):
 def shard_seeds(keys: jax.Array, mesh: Mesh) -> jax.Array:
     """Places per-seed keys (S, ...) with the seed axis split over the mesh's "seed" axis."""
     return jax.device_put(keys, NamedSharding(mesh, P(SEED_AXIS)))
+
+
+def seed_shardings(tree: Any, axes: Any, mesh: Mesh) -> Any:
+    """Shardings for a vmapped-over-seeds pytree: leaves under an `axes` entry of 0 split over
+    the "seed" axis, those under None replicated. `axes` is a prefix of `tree` (for a training
+    state, `trainer.SEED_AXES`).
+
+    Pinning a program's input and output to these keeps the state's placement a fixed point of
+    the training loop; left to XLA, init may replicate a leaf (a zero bias) that the training
+    chunk then returns split, and the next call rejects the state.
+    """
+    split, whole = NamedSharding(mesh, P(SEED_AXIS)), NamedSharding(mesh, P())
+    return jax.tree.map(
+        lambda ax, sub: jax.tree.map(lambda _: whole if ax is None else split, sub),
+        axes, tree, is_leaf=lambda x: x is None,
+    )

@@ -1,6 +1,7 @@
 """Data parallelism on 4 CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=4, in a
 subprocess, since the device count is fixed when jax starts): envs sharded over 4 devices give
-the unsharded learning result, and seeds sharded over 4 devices the unsharded per-seed results."""
+the unsharded learning result, and seeds sharded over 4 devices the unsharded per-seed results;
+the CLI trains and resumes with seeds and envs both sharded."""
 
 import os
 import subprocess
@@ -47,6 +48,21 @@ SCRIPT = textwrap.dedent("""
     jax.tree.map(close, ts_v.params, ts_s.params)
     close(m_v["eval"]["return"], m_s["eval"]["return"])
     print("seeds sharded: equal")
+
+    # the CLI: seeds over devices (mesh 2 x 2, both axes used) for more than one chunk, resumed
+    import json, os, tempfile
+    from experiments.run import main
+    out = os.path.join(tempfile.mkdtemp(), "run")
+    tiny = ["--set=" + f"{k}={json.dumps(v)}" for k, v in
+            dict(unroll_length=16, num_minibatches=4, num_epochs=2, num_evals=3, num_eval_envs=8,
+                 final_eval_episodes=8, episode_length=64).items()]
+    args = ["--env=unicycle", "--algo=ppo", "--seeds=2", "--num-envs=32", "--total-steps=1536",
+            "--quiet", "--out", out, *tiny]
+    assert main(args) == 0
+    assert main(["--resume", out, "--quiet"]) == 0
+    summary = json.load(open(os.path.join(out, "summary.json")))
+    assert summary["status"] == "completed", summary["status"]
+    print("cli sharded: ok")
 """)
 
 
@@ -56,3 +72,4 @@ def test_one_and_four_devices_agree():
                          text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "envs sharded: equal" in out.stdout and "seeds sharded: equal" in out.stdout
+    assert "cli sharded: ok" in out.stdout
