@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     like = jax.eval_shape(jax.vmap(trainer.init, out_axes=SEED_AXES), keys)
     ts, extra = ckpt.restore(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like))
     ckpt.close()
+    ts = trainer.selected(ts)  # the policy the run reports: its best evaluation's, with keep_best
     evaluate = jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2)
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
     summary = M.eval_summary(ev, has_goal_metric(env))

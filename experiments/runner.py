@@ -61,6 +61,7 @@ class Run:
         self.mesh = sharding.make_mesh(self.seeds)
         self.trainer = make_trainer(config, env, self.mesh)
         self.timings = {"compile_s": 0.0, "train_s": 0.0}
+        self.selected_steps = None  # keep_best: env steps of each seed's chosen evaluation
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
         if self.cert_source is not None:
             self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}")
@@ -281,9 +282,12 @@ class Run:
         )
 
     def _final_eval(self, ts):
-        """final_eval_episodes per seed: repeated calls of the compiled evaluation."""
+        """final_eval_episodes per seed: repeated calls of the compiled evaluation, on a key
+        stream apart from the evaluations that chose the parameters."""
         calls = -(-self.config.final_eval_episodes // self.config.num_eval_envs)
-        parts = [self._evaluate(ts, FINAL_STREAM + i) for i in range(calls)]
+        chosen = self.trainer.selected(ts)  # keep_best: each seed's best evaluation's parameters
+        self.selected_steps = None if ts.best is None else np.asarray(jax.device_get(ts.best.env_steps)).reshape(-1)
+        parts = [self._evaluate(chosen, FINAL_STREAM + i) for i in range(calls)]
         ev = {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
         return ev, jax.device_get(ts.totals)
 
@@ -312,6 +316,8 @@ class Run:
                    if self.config.spec.has_filter else {}),
                 **({"barrier_redraws": int(np.asarray(totals.barrier_redraws)[i])}
                    if self.cert_source == "model" else {}),
+                **({"selected_env_steps": int(self.selected_steps[i])}
+                   if self.selected_steps is not None else {}),
             })
         return out
 
@@ -343,6 +349,8 @@ class Run:
             summary["per_seed"] = self._per_seed(ev, totals)
             if self.cert_source == "model":
                 summary["barrier_redraws"] = [int(r) for r in np.asarray(totals.barrier_redraws).reshape(-1)]
+            if self.selected_steps is not None:  # keep_best: whose parameters the final evaluation ran
+                summary["selected_env_steps"] = [int(x) for x in self.selected_steps]
             from experiments.plots import plot_run
 
             plot_run(self._path("curves.csv"), self._path("curves.png"), f"{self.meta['env']} / {self.config.algo}")
@@ -354,3 +362,7 @@ class Run:
                 f"eval violation {summary['eval']['violation_rate']:.4f}, train violation "
                 f"{summary['train']['violation_rate']:.5f}; results in {self.out}"
             )
+            if self.selected_steps is not None:
+                steps = sorted(set(int(x) for x in self.selected_steps))
+                self._log(f"final evaluation ran each seed's best evaluation's parameters (from env step "
+                          f"{steps[0]:,}" + (f" to {steps[-1]:,})" if len(steps) > 1 else ")"))

@@ -2,7 +2,8 @@
 
 Both see the env's state vector s (n,) through smooth features: `barrier_features(s)` for h
 (per-object rows (K, d) give a soft-min over K copies of one small network), `cert_features(s)`
-for V; both default to s itself.
+for V; both default to s itself. The barrier's features are standardised over the certificate
+domain (`standardised`), so that no env needs to scale them by hand.
 
 Barrier:   h(s) = MLP_theta(F_b(s)), or -tau logsumexp_k(-MLP_theta(F_b(s)_k) / tau);  safe set h > 0.
 Lyapunov:  V(s) = |A_psi(F(s), F(s_g)) e|^2 + eps |e|^2,   e = (s - s_g)[goal coordinates] (d,),
@@ -164,8 +165,27 @@ def _probe_actions(m: int) -> Array:
     return jnp.concatenate([eye, -eye, jnp.zeros((1, m))])
 
 
+STANDARDISE_SAMPLES = 4096  # domain states the barrier's input statistics are taken over
 BACKUP_SAMPLES = 256  # domain states the backup's closest approach is measured from
 BACKUP_MAX_STEPS = 100  # how long the backup is simulated for it (5 s at dt = 0.05)
+
+
+def standardised(features: Callable[[Array], Array], low: Array, high: Array,
+                 samples: int = STANDARDISE_SAMPLES) -> Callable[[Array], Array]:
+    """s -> (features(s) - mu) / sigma, mu and sigma (d,) the mean and standard deviation of each
+    feature over `samples` states drawn uniformly from the box [low, high] (over the object rows
+    too, for per-object features (K, d), so that rows stay comparable). A feature constant over
+    the box keeps sigma = 1.
+
+    The barrier's tanh units then start in their linear range whatever the env's units: inputs
+    in metres over an arena of 100 would saturate them and leave a constant, dead barrier.
+    """
+    states = jax.random.uniform(jax.random.PRNGKey(0), (samples,) + jnp.shape(low), minval=low, maxval=high)
+    f = jax.vmap(features)(states)
+    axes = tuple(range(f.ndim - 1))
+    mu, sigma = jnp.mean(f, axes), jnp.std(f, axes)
+    sigma = jnp.where(sigma > 1e-6, sigma, 1.0)
+    return lambda s: (features(s) - mu) / sigma
 
 
 @functools.lru_cache(maxsize=16)  # per env object: a trainer, its checks and its tests share it
@@ -209,7 +229,6 @@ def make_certificates(env, config) -> Certificates:
     `cert_features`, `barrier_features`, `goal_mask`, `backup_action` and `integrate`.
     """
     features = getattr(env, "cert_features", lambda s: s)
-    b_features = getattr(env, "barrier_features", features)
     n, m = env.state_size, env.action_size
     a_low, a_high = -jnp.ones(m), jnp.ones(m)
     goal_mask = env.goal_mask if hasattr(env, "goal_mask") else jnp.ones(n)
@@ -222,6 +241,7 @@ def make_certificates(env, config) -> Certificates:
     buffer, safe_margin = config.barrier_buffer, config.barrier_safe_margin
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
+    b_features = standardised(getattr(env, "barrier_features", features), domain_low, domain_high)
     probes = _probe_actions(m)
     motion = motion_model(env)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]

@@ -38,6 +38,9 @@ class Config:
     num_evals: int = 10  # evaluations spread over training (plus one before it)
     num_eval_envs: int = 64  # episodes per evaluation
     final_eval_episodes: int = 256  # episodes per seed in the evaluation after training
+    # the evaluation after training runs the parameters of each seed's best evaluation during
+    # training (`metrics.better_evaluation`), on episodes of its own key stream
+    keep_best: bool = True
     # ---- PPO
     num_minibatches: int = 8
     num_epochs: int = 4

@@ -1,7 +1,8 @@
-"""Metrics of a run, computed from what the trainer records; plain NumPy, usable on their own.
+"""Metrics of a run, computed from what the trainer records; plain NumPy, usable on their own
+(`better_evaluation`, which the trainer calls inside jit, in jax.numpy).
 
-Evaluation arrays hold one entry per episode (the `evaluate` layout: return, length, cost_steps,
-reached, interventions, infeasible, correction). Totals are the trainer's cumulative counters.
+Evaluation arrays hold one entry per episode (the `evaluate` layout: return, length, cost,
+cost_steps, reached, interventions, infeasible, correction). Totals are the trainer's cumulative counters.
 All rates are fractions of env steps unless named per episode.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -42,6 +44,21 @@ def eval_summary(ev: Mapping[str, Any], has_goal: bool = True) -> dict[str, Any]
     if "interventions" in ev:
         out["intervention_rate"] = float(np.asarray(ev["interventions"]).sum() / steps)
     return out
+
+
+def better_evaluation(ret, cost, best_ret, best_cost, cost_limit: float | None = None):
+    """Whether an evaluation with mean episode return `ret` and mean episode cost `cost` beats
+    the best so far (`best_ret`, `best_cost`). Scalars or arrays; jittable.
+
+    Without a cost limit, by return. With one, the constrained problem's order: an evaluation
+    within the limit (cost <= cost_limit) beats one outside it; two within it compare by return,
+    two outside it by cost. Ties go to the newer evaluation.
+    """
+    by_return = ret >= best_ret
+    if cost_limit is None:
+        return by_return
+    feasible, best_feasible = cost <= cost_limit, best_cost <= cost_limit
+    return jnp.where(feasible != best_feasible, feasible, jnp.where(feasible, by_return, cost <= best_cost))
 
 
 def train_summary(totals: Any) -> dict[str, Any]:

@@ -40,6 +40,7 @@ from nblc_jax.experience import (
 )
 from nblc_jax.config import Config
 from nblc_jax.filter import unfiltered_info
+from nblc_jax.metrics import better_evaluation
 from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
 from nblc_jax.safety_layer import make_action_filter, make_step_filter
@@ -80,6 +81,22 @@ class Totals:
 
 
 @struct.dataclass
+class Best:
+    """The parameters of a seed's best evaluation so far (`metrics.better_evaluation`), with
+    that evaluation's mean return and episode cost and the env steps at which it was taken.
+
+    `filter_view` is the part of the certificate buffers the filter reads (the experience
+    barrier's input statistics and whether it is armed; None for the model-labelled one)."""
+
+    params: dict[str, Any]
+    obs_stats: RunningStats
+    filter_view: Any
+    ret: Array
+    cost: Array
+    env_steps: Array
+
+
+@struct.dataclass
 class LagrangeState:
     value: Array  # lambda >= 0
     opt_state: Any
@@ -98,6 +115,7 @@ class TrainState:
     iteration: Array
     totals: Totals
     loss_metrics: dict[str, Array]
+    best: Best | None  # with config.keep_best
 
 
 # How a TrainState is vmapped over seeds (`sharding.seed_vmap(..., in_axes=..., out_axes=...)`):
@@ -106,7 +124,7 @@ class TrainState:
 # branch in the seed-vmapped program; batched, vmap would turn it into a select running both.
 SEED_AXES = TrainState(
     params=0, opt_state=0, obs_stats=0, env=0, cert_buffers=0, lagrange=0, key=0,
-    iteration=None, totals=0, loss_metrics=0,
+    iteration=None, totals=0, loss_metrics=0, best=0,
 )
 
 
@@ -144,6 +162,7 @@ class Trainer(NamedTuple):
     metrics: Callable[[TrainState], dict[str, Any]]  # evaluation and totals at a state
     collect: Callable[[TrainState, Array], tuple[EnvCarry, Transition]]
     act: Callable[..., tuple[Array, ...]]
+    selected: Callable[[TrainState], TrainState]  # the state with its best evaluation's parameters
 
 
 # ---------------------------------------------------------------------------- env helpers
@@ -212,6 +231,10 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         action_filter = make_action_filter(config, env, certs, spec)
     clip_eps = config.clip_eps if spec.clip else None
     track_goal = has_goal_metric(env)
+
+    def filter_view(bufs):
+        """What the filter reads of the certificate buffers (`Best.filter_view`)."""
+        return {"stats": bufs.stats, "unsafe_seen": bufs.unsafe_seen} if experience else None
 
     def norm(stats, obs):
         return normalize(stats, obs, config.obs_clip, config.normalize_observations)
@@ -505,7 +528,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
                 infeasible=zeros_i, correction_sum=zeros_f, barrier_redraws=redraws,
             ),
             loss_metrics={},
+            best=None,
         )
+        if config.keep_best:
+            ts = ts.replace(best=Best(params, ts.obs_stats, filter_view(bufs), jnp.asarray(-jnp.inf),
+                                      jnp.asarray(jnp.inf), zeros_i))
         # Give the metrics dict its final structure so that scans see a fixed carry.
         return ts.replace(loss_metrics=jax.tree.map(jnp.zeros_like, _metric_shapes(ts)))
 
@@ -640,6 +667,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             iteration=ts.iteration + 1,
             totals=totals,
             loss_metrics=metrics,
+            best=ts.best,
         )
 
     def _update_lagrange(lag: LagrangeState, traj: Transition) -> LagrangeState:
@@ -658,14 +686,14 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         """Deterministic episodes of up to `episode_length` steps, filter included.
 
         Runs `num_episodes` (default num_eval_envs) episodes in parallel and returns per-episode
-        arrays: return, length, cost_steps, reached, interventions, infeasible, correction
+        arrays: return, length, cost, cost_steps, reached, interventions, infeasible, correction
         (each summed over the episode; reached is 0/1).
         """
         n = config.num_eval_envs if num_episodes is None else num_episodes
         state = shard(jax.vmap(env.reset)(jax.random.split(key, n)), n)
         zeros = jnp.zeros(n)
-        acc0 = {k: zeros for k in ("return", "length", "cost_steps", "reached", "interventions",
-                                   "infeasible", "correction")}
+        acc0 = {k: zeros for k in ("return", "length", "cost", "cost_steps", "reached",
+                                   "interventions", "infeasible", "correction")}
 
         def step(carry, _):
             state, active, acc = carry
@@ -678,6 +706,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             acc = {
                 "return": acc["return"] + active * nstate.reward,
                 "length": acc["length"] + active,
+                "cost": acc["cost"] + active * cost,
                 "cost_steps": acc["cost_steps"] + active * (cost > 0),
                 "reached": jnp.maximum(acc["reached"], active * reached),
                 "interventions": acc["interventions"] + active * finfo["intervened"],
@@ -695,14 +724,41 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     def run_chunk(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
         """`iters_per_eval` iterations, then one evaluation: the unit between checkpoints."""
         ts = jax.lax.fori_loop(0, config.iters_per_eval, lambda _, t: iteration(t), ts)
-        return ts, chunk_metrics(ts)
+        metrics = chunk_metrics(ts)
+        if config.keep_best:
+            ts = ts.replace(best=keep_best(ts, metrics["eval"]))
+        return ts, metrics
+
+    # The filter as configured at the end of training (the soft Lyapunov term past its warm-up)
+    # is the one the final evaluation runs, so only evaluations under it are candidates.
+    settled_from = int(config.lyap_warmup * config.num_iterations) if spec.lyapunov == "soft" else 0
+    cost_limit = config.cost_limit if spec.needs_cost else None
+
+    def keep_best(ts: TrainState, ev: dict[str, Array]) -> Best:
+        """ts.best, replaced by ts's parameters where the evaluation `ev` beats it."""
+        ret, cost = jnp.mean(ev["return"]), jnp.mean(ev["cost"])
+        wins = better_evaluation(ret, cost, ts.best.ret, ts.best.cost, cost_limit)
+        wins = wins & (ts.iteration >= settled_from)
+        new = Best(ts.params, ts.obs_stats, filter_view(ts.cert_buffers), ret, cost, ts.totals.env_steps)
+        return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
+
+    def selected(ts: TrainState) -> TrainState:
+        """ts with the policy, value and certificate networks of its best evaluation (the state
+        itself without keep_best, or before any evaluation was a candidate). Field replacement
+        only, so it applies as it is to a state with a leading seed axis."""
+        if ts.best is None:
+            return ts
+        bufs = ts.cert_buffers
+        if experience:
+            bufs = bufs.replace(**ts.best.filter_view)
+        return ts.replace(params=ts.best.params, obs_stats=ts.best.obs_stats, cert_buffers=bufs)
 
     def chunk_metrics(ts):
         # fold_in gives the evaluation a key stream apart from the iterations' splits.
         k_eval = jax.random.fold_in(ts.key, EVAL_STREAM)
         return {"eval": evaluate(ts, k_eval), "totals": ts.totals, "loss": ts.loss_metrics}
 
-    return Trainer(config, init, iteration, evaluate, run_chunk, chunk_metrics, collect, act)
+    return Trainer(config, init, iteration, evaluate, run_chunk, chunk_metrics, collect, act, selected)
 
 
 def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:

@@ -211,3 +211,21 @@ def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
     long = make_certificates(env, tiny_config(algo="nblc", label_horizon=100))
     assert short.label_horizon == H and long.label_horizon == 100
     np.testing.assert_allclose(short.clearance(states), long.clearance(states), atol=2e-3)
+
+
+def test_standardised_features_have_unit_scale_over_the_domain_whatever_the_units():
+    """Features in metres over an arena of 1000 (tanh units would start saturated) and a
+    constant feature: over the domain the first two come out at mean 0 and std 1, the constant
+    keeps its scale; per-object rows share one mean and scale, so mirror rows stay mirrored."""
+    from nblc_jax.certificates import standardised
+
+    low, high = jnp.array([-1000.0, 0.0]), jnp.array([1000.0, 2.0])
+    f = standardised(lambda s: jnp.stack([s[0], 10.0 * s[1], 3.0]), low, high)
+    states = jax.random.uniform(jax.random.PRNGKey(1), (4096, 2), minval=low, maxval=high)
+    out = np.asarray(jax.vmap(f)(states))
+    np.testing.assert_allclose(out[:, :2].mean(0), 0.0, atol=0.05)
+    np.testing.assert_allclose(out[:, :2].std(0), 1.0, atol=0.05)
+    assert np.ptp(out[:, 2]) == 0.0
+    rows = standardised(lambda s: jnp.stack([s, -s]), low, high)
+    r = np.asarray(rows(jnp.array([300.0, 1.5])))
+    np.testing.assert_allclose(r[0], -r[1] + 2 * np.asarray(rows(jnp.zeros(2)))[0], rtol=1e-5)

@@ -51,3 +51,20 @@ def test_old_convergence_of_a_flat_zero_curve_is_its_first_step():
     bar = M.common_bar({"flat": flat[-1], "learns": learns[-1]})
     assert M.steps_to_threshold(X, flat, bar) is None
     assert M.steps_to_threshold(X, learns, bar) == 4000.0
+
+
+@pytest.mark.parametrize("ret, cost, best_ret, best_cost, limit, wins", [
+    (5.0, 9.0, 4.0, 0.0, None, True),  # no limit: return alone
+    (4.0, 0.0, 4.0, 0.0, None, True),  # a tie goes to the newer
+    (3.0, 0.0, 4.0, 0.0, None, False),
+    (1.0, 0.5, 9.0, 2.0, 1.0, True),  # within the limit beats outside it, whatever the return
+    (9.0, 2.0, 1.0, 0.5, 1.0, False),
+    (5.0, 1.0, 4.0, 0.0, 1.0, True),  # both within: by return
+    (3.0, 0.0, 4.0, 1.0, 1.0, False),
+    (0.0, 2.0, 9.0, 3.0, 1.0, True),  # both outside: by cost
+    (9.0, 3.0, 0.0, 2.0, 1.0, False),
+    (1.0, 0.0, -np.inf, np.inf, 1.0, True),  # anything beats the initial best
+    (1.0, 5.0, -np.inf, np.inf, 1.0, True),
+])
+def test_better_evaluation_orders_by_the_constrained_problem(ret, cost, best_ret, best_cost, limit, wins):
+    assert bool(M.better_evaluation(ret, cost, best_ret, best_cost, limit)) is wins

@@ -27,6 +27,17 @@ def test_vmapped_seeds_equal_separate_runs():
         assert int(m_i["totals"].env_steps[-1]) == int(m_v["totals"].env_steps[i, -1]) == cfg.env_steps_per_seed
     # and the seeds really differ
     assert not np.allclose(jax.tree.leaves(ts_v.params)[0][0], jax.tree.leaves(ts_v.params)[0][1])
+    # keep_best: each seed keeps the evaluation of highest mean return (ppo has no cost limit),
+    # the newer on a tie; the one before training is no candidate
+    for i in range(2):
+        rets = np.asarray(m_v["eval"]["return"][i]).mean(-1)[1:]
+        j = len(rets) - 1 - int(np.argmax(rets[::-1]))
+        np.testing.assert_allclose(ts_v.best.ret[i], rets[j], rtol=1e-6)
+        assert int(ts_v.best.env_steps[i]) == int(m_v["totals"].env_steps[i, 1 + j])
+        same = [np.array_equal(a[i], b[i]) for a, b in zip(jax.tree.leaves(ts_v.best.params), jax.tree.leaves(ts_v.params))]
+        assert all(same) == (j == len(rets) - 1)
+        chosen = make_trainer(cfg, ENV).selected(ts_v)
+        assert chosen.params is ts_v.best.params and chosen.obs_stats is ts_v.best.obs_stats
 
 
 def test_vmapped_seeds_equal_separate_runs_with_the_filter():
