@@ -167,7 +167,7 @@ def figures(out: str, runs: dict[str, str], ablations: bool) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from experiments.run import UsageError, parse_set
+    from experiments.run import UsageError, add_cache_flags, parse_set, set_up_cache
     import envs
     from nblc_jax.algos import ALGOS
     from nblc_jax.config import Config, ConfigError
@@ -184,8 +184,10 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default=None)
     p.add_argument("--quiet", action="store_true")
+    add_cache_flags(p)
     try:
         args = p.parse_args(argv)
+        set_up_cache(args)
         algos = [a for a in args.algos.split(",") if a]
         if args.ablations:
             algos += [a for a in ABLATIONS if a not in algos]

@@ -50,7 +50,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no per-evaluation progress lines")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; see docs/performance.md)")
+    add_cache_flags(p)
     return p
+
+
+def add_cache_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="JAX's persistent compilation cache (default $JAX_COMPILATION_CACHE_DIR, "
+                        "else ~/.cache/nblc_jax/jax): a second run of the same programs loads them")
+    p.add_argument("--no-compile-cache", action="store_true", help="compile everything afresh, cache nothing")
+
+
+def set_up_cache(args) -> None:
+    """Turns the compilation cache on as the flags say; an unusable directory is a usage error."""
+    from nblc_jax.xla_options import default_cache_dir, use_compilation_cache
+
+    if args.no_compile_cache:
+        use_compilation_cache(None)
+        return
+    path = args.compile_cache or default_cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--compile-cache {path}: cannot create it ({e.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise UsageError(f"--compile-cache {path}: not writable (or pass --no-compile-cache)")
+    use_compilation_cache(path)
 
 
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
@@ -137,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             jax.distributed.initialize()  # reads JAX_COORDINATOR_ADDRESS etc. or the cluster's
         env, config, meta = resolve(args)
+        set_up_cache(args)
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -22,7 +22,7 @@ import numpy as np
 
 from nblc_jax import metrics as M
 from nblc_jax import sharding
-from nblc_jax.checkpoint import Checkpointer
+from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer
 from nblc_jax.config import Config
 from nblc_jax.experience import cert_source
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, has_goal_metric, make_trainer
@@ -246,6 +246,9 @@ class Run:
             print(f"error: training diverged: {e}; data up to the last evaluation is in {self.out}", file=sys.stderr)
             self._finish(None, None, "diverged", t_start)
             return 1
+        except CheckpointMismatch as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
             print(f"interrupted; data and the last checkpoint are in {self.out} (continue with --resume {self.out})", file=sys.stderr)
             self._finish(None, None, "interrupted", t_start)

@@ -19,6 +19,10 @@ import jax
 import orbax.checkpoint as ocp
 
 
+class CheckpointMismatch(ValueError):
+    """A checkpoint that does not fit the training state it is restored into."""
+
+
 def _size(x) -> int:
     return int(getattr(x, "size", 1))
 
@@ -52,16 +56,28 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _non_empty(like))
-        restored = self._manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), extra=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), extra=ocp.args.JsonRestore()
+                ),
+            )
+            fits = len(restored["state"]) == len(abstract) and all(
+                x.shape == a.shape and x.dtype == a.dtype for x, a in zip(restored["state"], abstract)
+            )
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one line
+            raise CheckpointMismatch(self._mismatch(step, str(e).splitlines()[0][:120] if str(e) else type(e).__name__)) from None
+        if not fits:
+            raise CheckpointMismatch(self._mismatch(step, "its arrays differ in number or shape"))
         leaves, treedef = jax.tree.flatten(like)
         full = iter(restored["state"])
         leaves = [x if _size(x) == 0 else next(full) for x in leaves]
         return jax.tree.unflatten(treedef, leaves), dict(restored["extra"] or {})
+
+    def _mismatch(self, step: int, why: str) -> str:
+        return (f"checkpoint {step} under {self.directory} does not fit this run's training state "
+                f"(written by another version of the code, or for another config or env): {why}")
 
     def close(self) -> None:
         self._manager.close()

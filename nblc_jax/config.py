@@ -8,6 +8,7 @@ through JSON. Derived sizes (iterations, batch) are properties, never stored.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import typing
@@ -209,8 +210,10 @@ class Config:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
+            guesses = [g for k in unknown for g in difflib.get_close_matches(k, known, n=1)]
+            hint = f" (did you mean {', '.join(guesses)}?)" if guesses else ""
             raise ConfigError(
-                f"unknown config key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(known))}"
+                f"unknown config key(s) {', '.join(unknown)}{hint}; valid keys: {', '.join(sorted(known))}"
             )
         return cls(**values)
 

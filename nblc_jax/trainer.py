@@ -14,6 +14,10 @@ One iteration (all inside jit, vmappable over seeds):
   4. the observation statistics absorb this rollout's observations (after the update, so the
      data of an iteration is collected and trained on under the same normalisation).
 
+Every `iters_per_eval` iterations (`run_chunk`) an evaluation; with `keep_best` each seed keeps
+the parameters of its best evaluation (`Best`, `metrics.better_evaluation`), which `selected`
+returns for the evaluation after training.
+
 The PPO ratio is computed on the policy's own proposal a_raw: the filter is treated as part of
 the environment, so pi(a_raw | s) is the probability of the action actually sampled and the
 ratio is exact; a penalty correction_penalty * |a_exec - a_nom|^2 in the reward teaches the policy
@@ -743,9 +747,10 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
 
     def selected(ts: TrainState) -> TrainState:
-        """ts with the policy, value and certificate networks of its best evaluation (the state
-        itself without keep_best, or before any evaluation was a candidate). Field replacement
-        only, so it applies as it is to a state with a leading seed axis."""
+        """ts with the networks and observation statistics of its best evaluation: the state
+        itself without keep_best, its initial parameters before any evaluation was a candidate
+        (the last evaluation always is). Field replacement only, so it applies as it is to a
+        state with a leading seed axis."""
         if ts.best is None:
             return ts
         bufs = ts.cert_buffers

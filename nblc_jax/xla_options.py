@@ -1,4 +1,5 @@
-"""XLA compiler options for this project's programs: `jit(f)` = `jax.jit(f, compiler_options=compiler_options())`.
+"""XLA compiler options for this project's programs: `jit(f)` = `jax.jit(f, compiler_options=compiler_options())`;
+and JAX's persistent compilation cache (`use_compilation_cache`), which the CLI turns on.
 
 On CPU, jaxlib 0.10 hands every reduction to a YNNPACK kernel of its own, a sum over two actions
 included: about 100 us for (1280, 16, 2) floats, where XLA's own loop fuses it with its
@@ -12,6 +13,7 @@ it is always safe. The options change no result beyond float rounding.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -41,3 +43,27 @@ def compiler_options(backend: str | None = None) -> dict[str, str]:
 def jit(fn, **kwargs):
     """`jax.jit(fn, **kwargs)` with `compiler_options()`: how the CLI compiles every program."""
     return jax.jit(fn, compiler_options=compiler_options(), **kwargs)
+
+
+
+def default_cache_dir() -> str:
+    """$JAX_COMPILATION_CACHE_DIR if set, else $XDG_CACHE_HOME/nblc_jax/jax (~/.cache/...)."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "nblc_jax", "jax")
+
+
+def use_compilation_cache(path: str | None) -> None:
+    """Turns JAX's persistent compilation cache on in directory `path` (None: off).
+
+    A program compiled once (same shapes, same code, same jax and device) is then loaded from disk
+    by the next process instead of compiled again; tracing and lowering still run. The cache key
+    is a hash of the lowered program, its compiler options, the jax and jaxlib versions and the
+    device, so a code change that changes a program misses the cache rather than reusing a stale
+    entry. Every program is cached, however short its compile. JAX does not bound the
+    directory's size (that needs the `filelock` package); delete it to reclaim the space.
+    """
+    jax.config.update("jax_compilation_cache_dir", path)
+    if path is not None:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -20,3 +20,19 @@ def test_round_trip_with_zero_size_leaves(tmp_path):
     np.testing.assert_array_equal(restored["nested"][0], state["nested"][0])
     assert int(restored["n"]) == 7
     assert restored["act"].shape == (4, 0) and restored["nested"][1].shape == (0,)
+
+
+def test_a_checkpoint_of_another_state_is_refused_in_one_line(tmp_path):
+    """A state with one more array (a newer TrainState) or another shape (another config)."""
+    import pytest
+
+    from nblc_jax.checkpoint import CheckpointMismatch
+
+    ckpt = Checkpointer(str(tmp_path / "c"))
+    ckpt.save(1, {"a": jnp.ones(3), "b": jnp.zeros((2, 2))}, {"eval_index": 1})
+    for like in ({"a": jnp.ones(3), "b": jnp.zeros((2, 2)), "c": jnp.ones(1)},
+                 {"a": jnp.ones(4), "b": jnp.zeros((2, 2))}):
+        with pytest.raises(CheckpointMismatch, match="does not fit this run's training state") as err:
+            ckpt.restore(like)
+        assert "\n" not in str(err.value)
+    ckpt.close()

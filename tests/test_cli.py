@@ -38,6 +38,7 @@ def cli(*args, timeout=600):
         (["--env=brax:nope"], "unknown brax env 'nope'"),
         (["--env=brax:inverted_pendulum", "--algo=nblc"], "reports no cost"),
         (["--resume=/nonexistent"], "no run.json there"),
+        (["--compile-cache=/proc/nope"], "--compile-cache /proc/nope: cannot create it"),
     ],
 )
 def test_bad_input_gives_one_line_and_exit_code_2(args, message):
@@ -94,6 +95,12 @@ def test_a_run_writes_its_files(finished_run):
     assert set(s["filter"]) == {"intervention_rate", "infeasible_rate", "mean_correction"}
     assert set(s["metrics"]) == {"training_stability", "convergence_steps", "reward_to_constraint"}
     assert s["compile_s"] > 0 and s["train_env_steps_per_s"] > 0
+    # keep_best: each seed's final evaluation ran the parameters of one of its evaluations
+    steps = {int(r["env_steps"]) for r in csv.DictReader(open(out / "curves.csv"))} - {0}
+    assert len(s["selected_env_steps"]) == 2 and set(s["selected_env_steps"]) <= steps
+    assert [p["selected_env_steps"] for p in s["per_seed"]] == s["selected_env_steps"]
+    # the compiled programs went to the compilation cache (conftest points it at a test directory)
+    assert os.listdir(os.environ["JAX_COMPILATION_CACHE_DIR"])
     rows = list(csv.DictReader(open(out / "curves.csv")))
     assert len(rows) == 2 * 5 and {r["seed"] for r in rows} == {"0", "1"}
     assert "env steps" in res.stdout and "steps/s" in res.stdout and "eval return" in res.stdout

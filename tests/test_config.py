@@ -33,6 +33,8 @@ def test_invalid_values_raise_one_line_errors(values, match):
 def test_unknown_keys_are_rejected_with_the_valid_ones_listed():
     with pytest.raises(ConfigError, match="unknown config key\\(s\\) lr; valid keys: .*learning_rate"):
         Config.from_dict({"lr": 1e-3})
+    with pytest.raises(ConfigError, match="lerning_rate \\(did you mean learning_rate\\?\\); valid keys"):
+        Config.from_dict({"lerning_rate": 1e-3})
 
 
 def test_json_round_trip_and_replace(tmp_path):
