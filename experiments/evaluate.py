@@ -2,7 +2,8 @@
 
     python -m experiments.evaluate DIR [--episodes=N] [--seed=I] [--out=PNG]
 
-Prints the evaluation metrics over N episodes per seed (deterministic policy, filter on). For an
+Prints the evaluation metrics over N episodes per seed (deterministic policy, filter on), of the
+parameters the run reports (each seed's best evaluation's, with `keep_best`). For an
 env with `draw_layout` and `planar_state` it also draws, for seed I: the hazards, the learned
 barrier's zero level set h = 0 (at rest and at speed) against the true boundary, level sets of
 the learned Lyapunov function, and evaluation trajectories with the filter's interventions

@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from nblc_jax.checkpoint import Checkpointer
 
@@ -22,10 +23,9 @@ def test_round_trip_with_zero_size_leaves(tmp_path):
     assert restored["act"].shape == (4, 0) and restored["nested"][1].shape == (0,)
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's aborted reads
 def test_a_checkpoint_of_another_state_is_refused_in_one_line(tmp_path):
     """A state with one more array (a newer TrainState) or another shape (another config)."""
-    import pytest
-
     from nblc_jax.checkpoint import CheckpointMismatch
 
     ckpt = Checkpointer(str(tmp_path / "c"))
