@@ -123,11 +123,13 @@ def main(argv=None) -> int:
     like = jax.eval_shape(jax.vmap(trainer.init, out_axes=SEED_AXES), keys)
     ts, extra = ckpt.restore(jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), like))
     ckpt.close()
+    chosen = None if ts.best is None else [int(x) for x in np.asarray(ts.best.env_steps).reshape(-1)]
     ts = trainer.selected(ts)  # the policy the run reports: its best evaluation's, with keep_best
     evaluate = jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2)
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
     summary = M.eval_summary(ev, has_goal_metric(env))
-    print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]), **summary}, indent=2))
+    print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]),
+                      **({"selected_env_steps": chosen} if chosen is not None else {}), **summary}, indent=2))
     if all(hasattr(inner, a) for a in ("draw_layout", "planar_state", "cert_state", "constraint")):
         one = jax.tree.map(lambda x: x[args.seed], ts.replace(iteration=None)).replace(iteration=ts.iteration)
         traj = trajectories(trainer, env, inner, one, jax.random.PRNGKey(7), 12, config.episode_length)

@@ -55,4 +55,5 @@ def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, caps
     from experiments.evaluate import main as evaluate  # restores the experience buffers too
 
     assert evaluate([str(out), "--episodes=4"]) == 0
-    assert '"episodes": 4' in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert '"episodes": 4' in printed and '"selected_env_steps"' in printed
