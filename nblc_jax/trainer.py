@@ -244,9 +244,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return normalize(stats, obs, config.obs_clip, config.normalize_observations)
 
     # ------------------------------------------------------------------ acting
+    warmup_iters = int(config.lyap_warmup * config.num_iterations)
+
     def lyap_on(iteration):
         """1.0 once a soft Lyapunov term is past its warm-up (a fraction of all iterations)."""
-        return (iteration >= int(config.lyap_warmup * config.num_iterations)).astype(jnp.float32)
+        return (iteration >= warmup_iters).astype(jnp.float32)
 
     def observe(state: State) -> Array:
         """What the certificates see of a batch of env states: (E, n), or (E, 0) without any."""
@@ -735,7 +737,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
     # The filter as configured at the end of training (the soft Lyapunov term past its warm-up)
     # is the one the final evaluation runs, so only evaluations under it are candidates.
-    settled_from = int(config.lyap_warmup * config.num_iterations) if spec.lyapunov == "soft" else 0
+    settled_from = warmup_iters if spec.lyapunov == "soft" else 0
     cost_limit = config.cost_limit if spec.needs_cost else None
 
     def keep_best(ts: TrainState, ev: dict[str, Array]) -> Best:
