@@ -49,6 +49,23 @@ def test_bad_input_gives_one_line_and_exit_code_2(args, message):
     assert "Traceback" not in out.stderr + out.stdout
 
 
+def test_the_compilation_cache_flags(tmp_path):
+    """--compile-cache DIR stores a compiled program in DIR; --no-compile-cache stores none, even
+    where $JAX_COMPILATION_CACHE_DIR names a directory."""
+    code = ("import sys, jax, jax.numpy as jnp\n"
+            "from experiments.run import build_parser, set_up_cache\n"
+            "set_up_cache(build_parser().parse_args(sys.argv[1:]))\n"
+            "jax.jit(lambda x: 2 * x)(jnp.ones(3)).block_until_ready()\n")
+    on, off = tmp_path / "on", tmp_path / "off"
+    off.mkdir()
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(off)}
+    for args in ([f"--compile-cache={on}"], ["--no-compile-cache"]):
+        out = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+    assert os.listdir(on) and not os.listdir(off)
+
+
 def test_malformed_config_file(tmp_path):
     path = tmp_path / "c.json"
     path.write_text('{"num_envs": 8,')
@@ -99,8 +116,6 @@ def test_a_run_writes_its_files(finished_run):
     steps = {int(r["env_steps"]) for r in csv.DictReader(open(out / "curves.csv"))} - {0}
     assert len(s["selected_env_steps"]) == 2 and set(s["selected_env_steps"]) <= steps
     assert [p["selected_env_steps"] for p in s["per_seed"]] == s["selected_env_steps"]
-    # the compiled programs went to the compilation cache (conftest points it at a test directory)
-    assert os.listdir(os.environ["JAX_COMPILATION_CACHE_DIR"])
     rows = list(csv.DictReader(open(out / "curves.csv")))
     assert len(rows) == 2 * 5 and {r["seed"] for r in rows} == {"0", "1"}
     assert "env steps" in res.stdout and "steps/s" in res.stdout and "eval return" in res.stdout
