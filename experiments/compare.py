@@ -171,6 +171,7 @@ def main(argv=None) -> int:
     import envs
     from nblc_jax.algos import ALGOS
     from nblc_jax.config import Config, ConfigError
+    from nblc_jax.trainer import effective_spec
 
     p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
@@ -206,7 +207,7 @@ def main(argv=None) -> int:
             base["num_envs"] = args.num_envs
         configs = {a: Config.from_dict({**base, "algo": a}) for a in algos}
         for a, c in configs.items():
-            envs.check_compatible(env, c.spec, args.env, c.cert_source)
+            envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source)
     except SystemExit as e:  # argparse's own usage errors
         return int(e.code or 0)
     except (UsageError, ConfigError, envs.EnvError) as e:

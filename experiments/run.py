@@ -135,7 +135,9 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     env = envs.make_from_spec(args.env, env_kwargs)
     if args.cost_only:
         env = envs.cost_only(env)
-    envs.check_compatible(env, config.spec, args.env, config.cert_source)
+    from nblc_jax.trainer import effective_spec
+
+    envs.check_compatible(env, effective_spec(config, env), args.env, config.cert_source)
     seeds = args.seeds if args.seeds is not None else DEFAULT_SEEDS
     from nblc_jax import sharding
 

@@ -69,6 +69,9 @@ class Run:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"
                    else f"env {meta['env']} has no goal (goal_state)")
             self._log(f"note: {why}: the Lyapunov parts of {config.algo} are off")
+        self.lagrangian = effective_spec(config, env).lagrangian
+        if self.lagrangian and not config.spec.lagrangian:
+            self._log("note: the policy also learns from the cost (a Lagrangian on the episode cost)")
 
     # ------------------------------------------------------------------ io
     def _path(self, name: str) -> str:
@@ -330,6 +333,7 @@ class Run:
             "env": self.meta["env"],
             "algo": self.config.algo,
             "cert_source": self.cert_source,
+            "lagrangian": bool(self.lagrangian),
             "cost_only": bool(self.meta.get("cost_only", False)),
             "seeds": self.seeds,
             "env_steps_per_seed": self.config.env_steps_per_seed,

@@ -24,6 +24,7 @@ class ConfigError(ValueError):
 ACTIVATIONS = ("tanh", "relu", "swish", "elu")
 FILTER_MODES = ("project", "reject")
 CERT_SOURCES = ("auto", "model", "experience")
+SWITCHES = ("auto", "on", "off")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,8 +67,19 @@ class Config:
     cost_limit: float = 1.0  # allowed cost per episode
     lagrange_init: float = 0.001
     lagrange_lr: float = 0.035
+    # the Lagrangian on the episode cost in the policy's objective: auto = the algorithm's own
+    # (ppo_lag), and on for a barrier learned from experience (the policy then learns from the
+    # cost as well as being filtered by a barrier that is only as good as its data)
+    lagrangian: str = "auto"
     # ---- safety filter
     filter_mode: str = "project"
+    # experience-labelled barrier: when no candidate keeps the condition and h(x) <= 0, execute
+    # the proposal (the barrier has no recovery to offer) instead of the candidate of largest c
+    lost_passes: bool = True
+    # experience-labelled barrier: the filter acts once the barrier classifies the replayed
+    # labelled states at least this well (the smaller of its safe and unsafe accuracy, over the
+    # last iteration's batches); 0: from the first cost on
+    arm_accuracy: float = 0.0
     cbf_alpha: float = 5.0  # class-K gain in  grad h . f + alpha h >= 0
     cbf_margin: float = 0.0  # robustness margin: grad h . f + alpha h >= margin
     oracle_alpha: float = 3.0  # first-order gain of the oracle's high-order CBF
@@ -88,6 +100,9 @@ class Config:
     # barrier (pretrained), every epoch for one learned from experience (no pretraining)
     cert_epochs: int = 0
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
+    # experience-labelled barrier: gradient steps of L_CBF alone per iteration, on top of the
+    # joint steps (it has no pretraining; its replay grows every iteration)
+    cert_extra_steps: int = 64
     replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
     replay_perturb: float = 0.02  # jitter around visited states, as a fraction of the domain
     barrier_eps: float = 0.02  # classification margin
@@ -136,6 +151,7 @@ class Config:
         _choice("activation", self.activation, ACTIVATIONS)
         _choice("filter_mode", self.filter_mode, FILTER_MODES)
         _choice("cert_source", self.cert_source, CERT_SOURCES)
+        _choice("lagrangian", self.lagrangian, SWITCHES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",
@@ -153,12 +169,12 @@ class Config:
             "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
             "lyap_slack_penalty", "correction_penalty", "lambda_b", "lambda_l", "cbf_margin",
             "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
-            "cert_epochs",
+            "cert_epochs", "cert_extra_steps",
             "barrier_buffer", "barrier_safe_margin",
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 0")
-        for name in ("gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction"):
+        for name in ("gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction", "arm_accuracy"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")
         if self.batch_size % self.num_minibatches:

@@ -201,6 +201,7 @@ class ExperienceBuffers:
     any: TransitionReplay  # transitions drawn uniformly from the rollouts
     stats: RunningStats  # of the certificate inputs o
     unsafe_seen: Array  # float32 scalar, unsafe states seen so far
+    accuracy: Array  # float32 scalar, min(safe, unsafe accuracy) of h on the last replayed batches
 
 
 # ---------------------------------------------------------------------------- the source
@@ -275,7 +276,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
     def init_buffers(reset_obs):
         stats = update_stats(init_stats(n), reset_obs)
         empty = transition_replay_init(config.replay_size, n, J)
-        return ExperienceBuffers(empty, empty, stats, jnp.zeros(()))
+        return ExperienceBuffers(empty, empty, stats, jnp.zeros(()), jnp.zeros(()))
 
     def lookahead(x, policy):
         """(o(step(x, a_j)) (J, n), escapes_j (J,), end states) of the probes; the step is pure:
@@ -335,7 +336,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         any_ = transition_replay_add(any_, explored, jnp.ones(n_explore))
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
         stats = update_stats(bufs.stats, flat["s"])
-        return ExperienceBuffers(danger, any_, stats, seen)
+        return ExperienceBuffers(danger, any_, stats, seen, bufs.accuracy)
 
     def sample_batch(key, bufs):
         k_d, k_a = jax.random.split(key)

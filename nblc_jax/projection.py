@@ -181,6 +181,9 @@ def _project_soft_2d(x, q, r, p, low, high, g, b):
         a0_, a1_, best = jnp.where(take, a[0], a0_), jnp.where(take, a[1], a1_), jnp.minimum(f, best)
     corner, feasible = _box_argmax(x, g, b, low, high)
     a = jnp.stack([jnp.where(feasible, a0_, corner[0]), jnp.where(feasible, a1_, corner[1])])
+    # The line's segment ends a_p + t d land on the box only up to rounding (jitted, one float32
+    # ulp outside was seen: tests/test_filter_adversarial.py).
+    a = jnp.clip(a, low, high)
     return a, jnp.maximum(0.0, q[0] * a[0] + q[1] * a[1] + r), feasible
 
 

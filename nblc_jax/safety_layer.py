@@ -106,7 +106,11 @@ def make_step_filter(config, env, xcerts):
 
     The condition is h(o(env.step(x, a))) - (1 - lam) h(o(x)) >= 0 (`filter.step_project`).
     Until the barrier has seen a state with cost > 0 it knows no hazard, and the proposal
-    passes unchanged.
+    passes unchanged; so it does while the barrier's accuracy on its replay is below
+    `config.arm_accuracy`. With `config.lost_passes`, where no candidate keeps the condition and
+    h(x) <= 0 the proposal passes too: the barrier says the state is lost and offers no
+    recovery, so the policy (which also learns from the cost) acts, not the candidate of
+    largest c on a barrier that is wrong there.
     """
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
@@ -117,8 +121,13 @@ def make_step_filter(config, env, xcerts):
         a, info = step_project(
             h, env.step, x, a_nom, rate=xcerts.rate, a_low=low, a_high=high, margin=config.cbf_margin,
         )
-        armed = bufs.unsafe_seen > 0
         a_nom = jnp.clip(a_nom, low, high)
+        armed = (bufs.unsafe_seen > 0) & (bufs.accuracy >= config.arm_accuracy)
+        if config.lost_passes:  # nothing certified from h(x) <= 0: the barrier has no recovery
+            lost = (info["feasible"] < 1) & (info["barrier_value"] <= 0)
+            a = jnp.where(lost, a_nom, a)
+            info = {**info, "intervened": jnp.where(lost, 0.0, info["intervened"]),
+                    "correction": jnp.where(lost, 0.0, info["correction"])}
         info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
         return jnp.where(armed, a, a_nom), info
 

@@ -180,12 +180,18 @@ def has_goal_metric(env: Env) -> bool:
 
 def effective_spec(config: Config, env: Env):
     """The algorithm's components on this env: the Lyapunov parts are off when it has no goal,
-    and when the barrier is learned from experience (V needs the env's model)."""
+    and when the barrier is learned from experience (V needs the env's model); the Lagrangian on
+    the cost is on with such a barrier, or as `config.lagrangian` says."""
     spec = config.spec
     if spec.lyapunov is not None and not hasattr(env, "goal_state"):
         spec = dataclasses.replace(spec, lyapunov=None)
-    if spec.learns_barrier and cert_source(config, env) == "experience":
+    experience = spec.learns_barrier and cert_source(config, env) == "experience"
+    if experience:
         spec = dataclasses.replace(spec, lyapunov=None)
+    if config.lagrangian != "auto":
+        spec = dataclasses.replace(spec, lagrangian=config.lagrangian == "on")
+    elif experience:
+        spec = dataclasses.replace(spec, lagrangian=True)
     return spec
 
 
@@ -238,7 +244,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
     def filter_view(bufs):
         """What the filter reads of the certificate buffers (`Best.filter_view`)."""
-        return {"stats": bufs.stats, "unsafe_seen": bufs.unsafe_seen} if experience else None
+        if not experience:
+            return None
+        return {"stats": bufs.stats, "unsafe_seen": bufs.unsafe_seen, "accuracy": bufs.accuracy}
 
     def norm(stats, obs):
         return normalize(stats, obs, config.obs_clip, config.normalize_observations)
@@ -440,6 +448,26 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
     lagrange_tx = optax.adam(config.lagrange_lr)
 
+    def barrier_steps(params, opt_state, bufs, key):
+        """`cert_extra_steps` steps of the experience barrier's L_CBF alone (its optimiser)."""
+        if not config.cert_extra_steps:
+            return params, opt_state
+
+        def step(carry, k):
+            params, opt_state = carry
+            batch = xcerts.sample_batch(k, bufs)
+
+            def loss(cert):
+                return xcerts.barrier_loss(cert["barrier"], bufs.stats, batch)[0]
+
+            cert = split(params)[1]
+            upd, cert_state = cert_tx.update(jax.grad(loss)(cert), opt_state["cert"], cert)
+            params = {**params, **optax.apply_updates(cert, upd)}
+            return (params, {**opt_state, "cert": cert_state}), None
+
+        keys = jax.random.split(jax.random.fold_in(key, 1), config.cert_extra_steps)
+        return jax.lax.scan(step, (params, opt_state), keys)[0]
+
     # ------------------------------------------------------------------ init
     def pretrain_certificates(params, key, bufs):
         """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states.
@@ -602,6 +630,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             # the batch is a sort, which on CPU costs as much as several minibatch steps).
             n_new = min(T * E, config.replay_size // 32)
             bufs = certs.update_buffers(bufs, k_rep, flat["s"][perms[0, :n_new]])
+        params0, opt0 = ts.params, ts.opt_state
+        if experience:
+            params0, opt0 = barrier_steps(params0, opt0, bufs, k_rep)
 
         def sgd_step(with_certs, carry, xs):
             params, opt_state = carry
@@ -634,7 +665,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         # then PPO alone: the certificate losses are the expensive part of an update.
         cert_epochs = config.cert_epochs or (config.num_epochs if experience else 1)
         n_cert = min(cert_epochs, config.num_epochs) if uses_certs else 0
-        carry, metrics = (ts.params, ts.opt_state), {}
+        carry, metrics = (params0, opt0), {}
         if n_cert:
             xs = (perms[:n_cert], k_mb[:n_cert])
             carry, metrics = jax.lax.scan(functools.partial(epoch, True), carry, xs)
@@ -644,6 +675,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             metrics = {**ppo_metrics, **{k: v for k, v in metrics.items() if k not in ppo_metrics}}
         params, opt_state = carry
         metrics = jax.tree.map(jnp.mean, metrics)
+        if experience:  # what arms the filter (`arm_accuracy`)
+            bufs = bufs.replace(accuracy=jnp.minimum(
+                metrics["barrier/safe_accuracy"], metrics["barrier/unsafe_accuracy"]))
         if spec.lagrangian:
             metrics["lagrange/lambda"] = lagrange.value
             metrics["lagrange/episode_cost"] = lagrange.episode_cost

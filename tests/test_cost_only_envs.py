@@ -48,9 +48,11 @@ def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, caps
     rc = main([f"--env={MODULE}:SafeSlider", "--cost-only", "--algo=nblc", "--seeds=1",
                f"--out={out}", *TINY_CLI])
     assert rc == 0
-    assert "learned from experience" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "learned from experience" in printed and "also learns from the cost" in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cert_source"] == "experience" and summary["cost_only"] is True
+    assert summary["lagrangian"] is True
     assert json.loads((out / "run.json").read_text())["cost_only"] is True
     from experiments.evaluate import main as evaluate  # restores the experience buffers too
 

@@ -17,7 +17,8 @@ from nblc_jax.experience import (
     transition_replay_add, transition_replay_init,
 )
 from nblc_jax.filter import step_project
-from nblc_jax.trainer import make_train, make_trainer
+from nblc_jax.safety_layer import make_step_filter
+from nblc_jax.trainer import effective_spec, make_train, make_trainer
 from test_import_path import Slider
 
 
@@ -183,7 +184,8 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     """The slider with only a cost (no model, constraint or goal), from safe starts: nblc's
     barrier, learned from its own violations, ends negative beyond the unsafe boundary and
     positive well inside it, and cuts the violations against ppo's at the same budget and seed
-    (measured on this machine: 3787 against 6151 steps)."""
+    (measured on the CPU: 570 against 6151 steps; 3787 before the cost-only nblc had the
+    Lagrangian and its extra barrier steps)."""
     env = Slider()
     env.start_high = 1.0
     cost = {}
@@ -200,3 +202,43 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     assert np.all(np.asarray(h(obs(jnp.array([1.5, 1.75])))) < 0)  # the cost starts at 1.3
     assert np.all(np.asarray(h(obs(jnp.array([-0.5, 0.0, 0.5])))) > 0)
     assert cost["nblc"] < 0.8 * cost["ppo"], cost
+
+
+def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lagrangian():
+    """Where no candidate keeps the condition and h(x) <= 0 the barrier has no recovery to offer:
+    with `lost_passes` the proposal passes (no intervention counted), without it the candidate of
+    largest c is executed; below `arm_accuracy` the filter passes everything. A barrier learned
+    from experience turns the cost's Lagrangian on."""
+    env = envs.cost_only(envs.make("unicycle"))
+    cfg = tiny_config(algo="nblc")
+    spec = effective_spec(cfg, env)
+    assert spec.lagrangian and spec.lyapunov is None
+    assert not effective_spec(cfg.replace(lagrangian="off"), env).lagrangian
+    assert effective_spec(cfg.replace(algo="ppo", lagrangian="on"), env).lagrangian
+    assert not effective_spec(cfg, envs.make("unicycle")).lagrangian  # the model source: as the paper
+
+    xc = make_experience_certificates(env, cfg)
+    params = xc.init(jax.random.PRNGKey(0))
+    last = params["params"]["MLP_0"]["Dense_2"]
+    params = {"params": {**params["params"], "MLP_0": {**params["params"]["MLP_0"], "Dense_2": {
+        "kernel": 10.0 * last["kernel"], "bias": last["bias"] - 50.0}}}}  # h << 0, varying with a
+    keys = jax.random.split(jax.random.PRNGKey(3), 16)
+    x = jax.vmap(env.reset)(keys)
+    bufs = xc.init_buffers(jax.vmap(xc.observe)(x)).replace(unsafe_seen=jnp.ones(()))
+    a_nom = jax.random.uniform(jax.random.PRNGKey(4), (16, 2), minval=-1.0, maxval=1.0)
+    # Two filters: the default one, and one with neither the lost pass nor an open gate.
+    strict = cfg.replace(lost_passes=False, arm_accuracy=0.5)
+    filters = {c: jax.jit(jax.vmap(make_step_filter(c, env, xc), in_axes=(None, None, 0, 0)))
+               for c in (cfg, strict)}
+    for c, acc, armed in ((cfg, 0.0, True), (strict, 1.0, True), (strict, 0.4, False)):
+        a, info = filters[c](params, bufs.replace(accuracy=jnp.asarray(acc, jnp.float32)), x, a_nom)
+        moved = np.any(np.asarray(a) != np.asarray(a_nom), axis=-1)
+        assert np.all(np.asarray(info["barrier_value"]) < 0) or not armed
+        if not armed:  # below `arm_accuracy`: everything passes, reported as unfiltered
+            assert not moved.any() and np.all(np.asarray(info["feasible"]) == 1)
+        elif c.lost_passes:  # lost: the proposal passes, no intervention counted
+            assert np.all(np.asarray(info["feasible"]) == 0)
+            assert not moved.any() and np.all(np.asarray(info["intervened"]) == 0)
+        else:  # the candidate of largest c
+            assert np.all(np.asarray(info["feasible"]) == 0)
+            assert moved.all() and np.all(np.asarray(info["intervened"]) == 1)
