@@ -65,11 +65,12 @@ class Run:
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
         if self.cert_source is not None:
             self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}")
-        if config.spec.lyapunov is not None and effective_spec(config, env).lyapunov is None:
+        spec = effective_spec(config, env)  # the components this env gets
+        if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"
                    else f"env {meta['env']} has no goal (goal_state)")
             self._log(f"note: {why}: the Lyapunov parts of {config.algo} are off")
-        self.lagrangian = effective_spec(config, env).lagrangian
+        self.lagrangian = spec.lagrangian
         if self.lagrangian and not config.spec.lagrangian:
             self._log("note: the policy also learns from the cost (a Lagrangian on the episode cost)")
 
