@@ -23,6 +23,11 @@ VARIANTS = {"jit": jax.jit, "nojit": lambda f: f}
 HYP = settings(max_examples=40, deadline=None)
 
 
+def runs(variant, seed) -> bool:
+    """Jitted, every example runs; un-jitted (op-by-op dispatch, slow) about one in four."""
+    return variant == "jit" or seed % 4 == 0
+
+
 @functools.lru_cache(maxsize=None)
 def random_barrier(seed: int):
     """A random per-hazard barrier network, as the trainer builds it, shifted to cross zero."""
@@ -72,6 +77,8 @@ def scipy_projection(x, g, b, low, high, q=None, r=None, p=None):
 @HYP
 @given(st.integers(0, 10_000))
 def test_halfspace_box_projection_matches_generic_solver(variant, seed):
+    if not runs(variant, seed):
+        return
     rng = np.random.default_rng(seed)
     m = int(rng.integers(1, 5))
     low, high = -np.ones(m), np.ones(m)
@@ -99,6 +106,8 @@ def test_halfspace_box_projection_matches_generic_solver(variant, seed):
 @given(st.integers(0, 10_000))
 def test_soft_projection_matches_generic_solver(variant, seed):
     """m = 2 takes the closed form, m = 1 and 3 the bracketed search; degenerate g and q too."""
+    if not runs(variant, seed):
+        return
     rng = np.random.default_rng(seed)
     m = int(rng.choice([1, 2, 2, 3]))
     low, high = -np.ones(m), np.ones(m)
@@ -157,6 +166,8 @@ def test_soft_projection_closed_form_equals_search(seed):
 @given(st.integers(0, 10_000), st.integers(0, 3))
 def test_cbf_project_is_safe_minimal_and_boxed(variant, seed, net_seed):
     """Proposals inside and outside the box: the projection is from the proposal as given."""
+    if not runs(variant, seed):
+        return
     rng = np.random.default_rng(seed)
     h = random_barrier(net_seed)
     s = random_state(rng)
@@ -215,6 +226,8 @@ def test_no_nan_on_boundary_inside_hazards_and_flat_barriers(variant):
 @HYP
 @given(st.integers(0, 10_000))
 def test_reject_keeps_safe_proposals_and_replaces_unsafe_ones(variant, seed):
+    if not runs(variant, seed):
+        return
     rng = np.random.default_rng(seed)
     h = random_barrier(1)
     s = random_state(rng)

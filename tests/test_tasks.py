@@ -1,5 +1,6 @@
 """What every registered task shares: registration, compatibility with every algorithm, jit and
-vmap over 1024 envs, cost in metrics and info, and a short nblc run from the CLI."""
+vmap over 1024 envs, cost in metrics and info, and a short nblc run from the CLI (the
+unicycle's in test_cli.py)."""
 
 import json
 
@@ -41,7 +42,8 @@ def test_jit_and_vmap_over_1024_envs(name):
     assert np.all(np.isfinite(np.asarray(nxt.obs)))
 
 
-@pytest.mark.parametrize("name", TASKS)
+# The unicycle's run is test_cli.py's (two seeds, the same flags), which checks more of it.
+@pytest.mark.parametrize("name", [t for t in TASKS if t != "unicycle"])
 def test_short_nblc_run_from_the_cli(name, tmp_path, capsys):
     out = tmp_path / name
     rc = main([f"--env={name}", "--algo=nblc", "--seeds=1", f"--out={out}", "--quiet", *TINY_CLI])
