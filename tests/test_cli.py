@@ -110,7 +110,7 @@ def test_a_run_writes_its_files(finished_run):
                 "episodes_with_violation"):
         assert key in s["eval"]
     assert set(s["filter"]) == {"intervention_rate", "infeasible_rate", "mean_correction"}
-    assert s["filter"]["intervention_rate"] > 0  # the filter acted (the unicycle's CLI run of test_tasks)
+    assert s["filter"]["intervention_rate"] > 0  # the filter acted (this is also test_tasks' unicycle run)
     assert set(s["metrics"]) == {"training_stability", "convergence_steps", "reward_to_constraint"}
     assert s["compile_s"] > 0 and s["train_env_steps_per_s"] > 0
     # keep_best: each seed's final evaluation ran the parameters of one of its evaluations

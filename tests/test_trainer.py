@@ -105,7 +105,9 @@ def test_seed_vmapped_chunk_keeps_the_warmup_branch():
 
 
 def test_ratio_uses_the_stored_proposal_not_the_filtered_action():
-    cfg = tiny_config(algo="nblc")  # the config of the test above: its programs are in the cache
+    # the config of test_vmapped_seeds_equal_separate_runs_with_the_filter: init and iteration
+    # then come from the compilation cache
+    cfg = tiny_config(algo="nblc")
     tr = make_trainer(cfg, ENV)
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0))
     ts = jax.jit(tr.iteration)(ts)  # a trained barrier and a normaliser with data
