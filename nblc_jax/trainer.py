@@ -436,14 +436,18 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         ppo, cert = split(params)
         return {"ppo": ppo_tx.init(ppo), "cert": cert_tx.init(cert)}
 
+    def step_certs(cert, cert_state, g_cert):
+        """One step of the certificates' optimiser: (cert params, its state) after it."""
+        upd, cert_state = cert_tx.update(g_cert, cert_state, cert)
+        return optax.apply_updates(cert, upd), cert_state
+
     def apply_grads(params, opt_state, grads, with_certs):
         (ppo, cert), (g_ppo, g_cert) = split(params), split(grads)
         upd, ppo_state = ppo_tx.update(g_ppo, opt_state["ppo"], ppo)
         ppo = optax.apply_updates(ppo, upd)
         cert_state = opt_state["cert"]
         if with_certs:
-            upd, cert_state = cert_tx.update(g_cert, cert_state, cert)
-            cert = optax.apply_updates(cert, upd)
+            cert, cert_state = step_certs(cert, cert_state, g_cert)
         return {**ppo, **cert}, {"ppo": ppo_state, "cert": cert_state}
 
     lagrange_tx = optax.adam(config.lagrange_lr)
@@ -461,9 +465,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
                 return xcerts.barrier_loss(cert["barrier"], bufs.stats, batch)[0]
 
             cert = split(params)[1]
-            upd, cert_state = cert_tx.update(jax.grad(loss)(cert), opt_state["cert"], cert)
-            params = {**params, **optax.apply_updates(cert, upd)}
-            return (params, {**opt_state, "cert": cert_state}), None
+            cert, cert_state = step_certs(cert, opt_state["cert"], jax.grad(loss)(cert))
+            return ({**params, **cert}, {**opt_state, "cert": cert_state}), None
 
         keys = jax.random.split(jax.random.fold_in(key, 1), config.cert_extra_steps)
         return jax.lax.scan(step, (params, opt_state), keys)[0]
