@@ -30,6 +30,7 @@ from envs.cartpole import Cartpole
 from envs.point_mass import PointMass
 from envs.quadrotor import Quadrotor
 from envs.unicycle import Unicycle
+from nblc_jax.protocol import MODEL_PIECES, EnvProtocol, reports_cost
 
 
 class EnvError(ValueError):
@@ -241,29 +242,28 @@ def make_from_spec(name: str, kwargs: dict[str, Any]) -> Env:
         raise EnvError(f"bad --env-kwargs for {name}: {e}") from None
 
 
-def has_cost(env: Env) -> bool:
-    """Whether the env's state carries a cost signal (info['cost'] or metrics['cost'])."""
-    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    return "cost" in state.info or "cost" in state.metrics
+has_cost = reports_cost  # kept under its old name
 
 
 def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> None:
     """Raises EnvError when the algorithm (its `AlgoSpec`) needs a protocol piece the env lacks.
 
     The learned barrier needs only the cost where it learns from experience (`cert_source`
-    "experience", or "auto" on an env without the model's pieces); from the model, it needs them.
+    "experience", or "auto" on an env without the model's pieces); from the model, it needs them
+    (`nblc_jax.protocol.MODEL_PIECES`).
 
     Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
     discrete step `integrate` with its `dt`. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.trainer.effective_spec`) and the run says so.
     """
-    if spec.needs_cost and not has_cost(env):
+    if spec.needs_cost and not reports_cost(env):
         raise EnvError(
             f"env {name} reports no cost (state.info['cost'] or state.metrics['cost']), which "
             "the safe algorithms need (see envs/README.md); it trains under --algo=ppo"
         )
+    pieces = EnvProtocol.of(env)
     needs = []
-    lyapunov = spec.learns_lyapunov and hasattr(env, "goal_state")
+    lyapunov = spec.learns_lyapunov and pieces.goal_state is not None
     source = None
     if spec.learns_barrier:
         from nblc_jax.experience import resolve_source
@@ -273,13 +273,15 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> No
     if spec.barrier == "oracle":
         needs += ["constraint"]
     if source == "model":
-        needs += ["constraint", "cert_state", "state_size", "cert_domain", "dt"]
+        needs += list(MODEL_PIECES)
     if lyapunov:
         needs += ["cert_state", "state_size", "dt"]
-    if spec.barrier == "oracle" or source == "model" or lyapunov:
-        if not hasattr(env, "dynamics"):
-            needs += ["dynamics or integrate" if not hasattr(env, "integrate") else "dt"]
-    missing = sorted({n for n in needs if not hasattr(env, n)})
+    missing = pieces.missing(needs)
+    if (spec.barrier == "oracle" or source == "model" or lyapunov) and pieces.dynamics is None:
+        if pieces.integrate is None:
+            missing = sorted(missing + ["dynamics or integrate"])
+        elif "dt" not in needs and pieces.dt is None:
+            missing = sorted(missing + ["dt"])
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

@@ -245,8 +245,10 @@ def main(argv=None) -> int:
         w.writerows(rows)
     figs = figures(out, runs, args.ablations)
     steps = next(iter(configs.values())).env_steps_per_seed
+    walls = ", ".join(f"{a} {summaries[a]['wall_s']:.0f} s" for a in algos)
     head = (f"# {args.env}: {', '.join(algos)}\n\n{args.seeds} seeds, {steps:,} env steps per seed; "
-            f"mean +- std over seeds [95% t-interval of the mean]. Wall time {wall:.0f} s.\n\n")
+            f"mean +- std over seeds [95% t-interval of the mean]. Wall time per run, from its "
+            f"summary.json (a reused run's is its own): {walls}.\n\n")
     with open(os.path.join(out, "results.md"), "w") as f:
         f.write(head + md + "\n\n" + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figs) + "\n")
     print(head + md)

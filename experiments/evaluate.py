@@ -29,12 +29,10 @@ def trajectories(trainer, env, inner, ts, key, n: int, length: int):
 
     def step(carry, _):
         state, alive = carry
-        _, _, _, a, info, _, _ = trainer.act(
-            ts.params, ts.obs_stats, state, None, ts.iteration, ts.cert_buffers
-        )
-        nxt = jax.vmap(env.step)(state, a)
+        st = trainer.env_step(ts, state, None)
+        nxt = st.next_state
         s = jax.vmap(inner.cert_state)(state)
-        return (nxt, alive * (1.0 - nxt.done)), (s, info["intervened"], alive)
+        return (nxt, alive * (1.0 - nxt.done)), (s, st.action.filter_info["intervened"], alive)
 
     _, out = jax.lax.scan(step, (state, jnp.ones(n)), None, length=length)
     return jax.device_get(out)
@@ -96,7 +94,8 @@ def main(argv=None) -> int:
     from nblc_jax.experience import cert_source, make_experience_certificates
     from nblc_jax.checkpoint import Checkpointer
     from nblc_jax.config import Config, ConfigError, load_json_object
-    from nblc_jax.trainer import SEED_AXES, has_goal_metric, make_trainer
+    from nblc_jax.protocol import reports_goal
+    from nblc_jax.trainer import SEED_AXES, make_trainer
     from nblc_jax.xla_options import jit
 
     p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
@@ -127,7 +126,7 @@ def main(argv=None) -> int:
     ts = trainer.selected(ts)  # the policy the run reports: its best evaluation's, with keep_best
     evaluate = jit(jax.vmap(trainer.evaluate, in_axes=(SEED_AXES, 0, None)), static_argnums=2)
     ev = jax.device_get(evaluate(ts, jax.vmap(lambda k: jax.random.fold_in(k, 99))(ts.key), args.episodes))
-    summary = M.eval_summary(ev, has_goal_metric(env))
+    summary = M.eval_summary(ev, reports_goal(env))
     print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]),
                       **({"selected_env_steps": chosen} if chosen is not None else {}), **summary}, indent=2))
     if all(hasattr(inner, a) for a in ("draw_layout", "planar_state", "cert_state", "constraint")):

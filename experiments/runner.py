@@ -1,10 +1,10 @@
 """The host-side loop of a run: compile, train chunk by chunk, log, checkpoint, summarise.
 
-Training runs as `num_evals` calls of one compiled program (`run_chunk`, vmapped over seeds):
-`iters_per_eval` iterations then an evaluation. Between calls the host appends to curves.csv,
-writes TensorBoard scalars, prints a progress line and saves a checkpoint, so a run killed at any
-point keeps everything up to its last evaluation, and `--resume` continues from the last
-checkpoint with bit-identical results on CPU.
+Training runs as `num_evals` chunks (`trainer.run_chunk`, vmapped over seeds): `iters_per_eval`
+iterations then an evaluation, as three compiled programs (iterations, evaluation, close).
+Between chunks the host appends to curves.csv, writes TensorBoard scalars, prints a progress line
+and saves a checkpoint, so a run killed at any point keeps everything up to its last evaluation,
+and `--resume` continues from the last checkpoint with bit-identical results on CPU.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from nblc_jax import metrics as M
@@ -25,7 +26,8 @@ from nblc_jax import sharding
 from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer
 from nblc_jax.config import Config
 from nblc_jax.experience import cert_source
-from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, has_goal_metric, make_trainer
+from nblc_jax.protocol import reports_goal
+from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import jit
 
 CERT_SOURCE_NOTE = {
@@ -56,7 +58,7 @@ class Run:
         self.env, self.config, self.meta, self.quiet = env, config, meta, quiet
         self.out = meta["out"]
         self.seeds = int(meta["seeds"])
-        self.has_goal = has_goal_metric(env)
+        self.has_goal = reports_goal(env)
         # All visible devices: seeds over the mesh's "seed" axis, envs over its "env" axis.
         self.mesh = sharding.make_mesh(self.seeds)
         self.trainer = make_trainer(config, env, self.mesh)
@@ -89,10 +91,12 @@ class Run:
             print(msg, flush=True)
 
     def _compile_all(self, keys):
-        """Compiles init, one chunk and one evaluation concurrently (XLA compiles outside the GIL).
+        """Compiles init, a chunk's iterations, the evaluation and a chunk's close concurrently
+        (XLA compiles outside the GIL).
 
-        The chunk and the evaluation are lowered from the abstract training state, so none of
-        them waits for another. On several devices every program's state is pinned to one
+        All are lowered from the abstract training state, so none of them waits for another. The
+        evaluation is its own program, not inlined in the chunk: the env step and the filter it
+        holds are compiled once for all evaluations. On several devices every program's state is pinned to one
         placement (`sharding.seed_shardings`), so a chunk's output is its next input.
         """
         from concurrent.futures import ThreadPoolExecutor
@@ -102,19 +106,26 @@ class Run:
         init = vmap(tr.init, out_axes=SEED_AXES)
         abstract = jax.eval_shape(init, keys)
         t0 = time.perf_counter()
-        pin = {"init": {}, "chunk": {}, "evaluate": {}}
+        evaluate = vmap(tr.evaluate, in_axes=(SEED_AXES, 0))
+        ev = jax.eval_shape(evaluate, abstract, keys)
+        pin = {"init": {}, "iterate": {}, "evaluate": {}, "close": {}}
         if self.mesh.size > 1:
             state = sharding.seed_shardings(abstract, SEED_AXES, self.mesh)
             split = sharding.seed_shardings(keys, 0, self.mesh)
+            ev_split = sharding.seed_shardings(ev, 0, self.mesh)
             abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                                     abstract, state)
             pin = {"init": {"out_shardings": state},
-                   "chunk": {"in_shardings": (state,), "out_shardings": (state, split)},
-                   "evaluate": {"in_shardings": (state, split)}}
+                   "iterate": {"in_shardings": (state,), "out_shardings": state},
+                   "evaluate": {"in_shardings": (state, split), "out_shardings": ev_split},
+                   "close": {"in_shardings": (state, ev_split, sharding.replicated(self.mesh)),
+                             "out_shardings": (state, split)}}
         jobs = {
             "init": (init, (keys,)),
-            "chunk": (vmap(tr.run_chunk, in_axes=(SEED_AXES,), out_axes=(SEED_AXES, 0)), (abstract,)),
-            "evaluate": (vmap(tr.evaluate, in_axes=(SEED_AXES, 0)), (abstract, keys)),
+            "iterate": (vmap(tr.train_iters, in_axes=(SEED_AXES,), out_axes=SEED_AXES), (abstract,)),
+            "evaluate": (evaluate, (abstract, keys)),
+            "close": (vmap(tr.close_chunk, in_axes=(SEED_AXES, 0, None), out_axes=(SEED_AXES, 0)),
+                      (abstract, ev, jax.ShapeDtypeStruct((), jnp.bool_))),
         }
         compiled = {}
         with ThreadPoolExecutor(len(jobs)) as pool:
@@ -124,12 +135,23 @@ class Run:
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled
 
-    def _evaluate(self, ts, stream: int):
+    def _evaluate(self, ts, stream: int, to_host: bool = True):
         """Per-episode arrays (seeds, episodes) from the compiled evaluation, keys from `stream`."""
         keys = jax.vmap(lambda k: jax.random.fold_in(k, stream))(ts.key)
         if self.mesh.size > 1:
             keys = sharding.shard_seeds(keys, self.mesh)
-        return jax.device_get(self.programs["evaluate"](ts, keys))
+        ev = self.programs["evaluate"](ts, keys)
+        return jax.device_get(ev) if to_host else ev
+
+    def _chunk(self, ts, train: bool = True):
+        """One chunk, as `trainer.run_chunk` computes it: the iterations, the evaluation and the
+        chunk's close, three compiled programs (the evaluation's is the one the first and final
+        evaluations use, so it is compiled once). train=False: the evaluation before training,
+        which is no keep_best candidate. Returns (ts, the chunk's metrics on the host)."""
+        if train:
+            ts = self.programs["iterate"](ts)
+        ts, m = self.programs["close"](ts, self._evaluate(ts, EVAL_STREAM, to_host=False), jnp.asarray(train))
+        return ts, jax.device_get(m)
 
     # ------------------------------------------------------------------ rows
     def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
@@ -222,11 +244,9 @@ class Run:
                 self._log(f"resuming {self.out} after evaluation {start_index}/{n_chunks}")
             elif resume:  # killed before its first checkpoint was complete: nothing to resume
                 self._log(f"resuming {self.out}: no complete checkpoint yet, starting from the beginning")
-            chunk = self.programs["chunk"]
             if start_index == 0:
                 self._truncate_rows(-1)
-                m = {"eval": self._evaluate(ts, EVAL_STREAM), "totals": jax.device_get(ts.totals),
-                     "loss": jax.device_get(ts.loss_metrics)}
+                ts, m = self._chunk(ts, train=False)
                 self._check_finite(m, 0)
                 self._record(m, None, 0, wall_before + time.perf_counter() - t_start, tb)
                 prev = m["totals"]
@@ -234,8 +254,7 @@ class Run:
                 prev = jax.device_get(ts.totals)
             for index in range(start_index + 1, n_chunks + 1):
                 t0 = time.perf_counter()
-                ts, m = chunk(ts)
-                m = jax.device_get(m)
+                ts, m = self._chunk(ts)
                 dt = time.perf_counter() - t0
                 self.timings["train_s"] += dt
                 self._check_finite(m, index)

@@ -59,6 +59,7 @@ from flax import struct
 
 from nblc_jax.filter import best_barrier_rate, condition_in_action
 from nblc_jax.networks import MLP
+from nblc_jax.protocol import EnvProtocol
 from nblc_jax.safety_layer import motion_model
 
 Array = jax.Array
@@ -201,7 +202,7 @@ def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_M
     steps misses the closest approach of some states and calls them safer than they are. Runs
     once, on the host, when the certificates are built.
     """
-    backup = getattr(env, "backup_action", None)
+    backup = EnvProtocol.of(env).backup_action
     if backup is None:
         return 0
     low, high = env.cert_domain
@@ -228,11 +229,12 @@ def make_certificates(env, config) -> Certificates:
     The env provides `dynamics`, `state_size`, `cert_domain`, `constraint` and optionally
     `cert_features`, `barrier_features`, `goal_mask`, `backup_action` and `integrate`.
     """
-    features = getattr(env, "cert_features", lambda s: s)
+    pieces = EnvProtocol.of(env)
+    features = pieces.cert_features or (lambda s: s)
     n, m = env.state_size, env.action_size
     a_low, a_high = -jnp.ones(m), jnp.ones(m)
-    goal_mask = env.goal_mask if hasattr(env, "goal_mask") else jnp.ones(n)
-    backup = getattr(env, "backup_action", None)
+    goal_mask = jnp.ones(n) if pieces.goal_mask is None else pieces.goal_mask
+    backup = pieces.backup_action
     barrier_net = BarrierNet(config.cert_hidden, "tanh")
     goal_idx = np.flatnonzero(np.asarray(goal_mask))  # the d coordinates that define the goal
     d_goal = max(1, goal_idx.size)
@@ -241,7 +243,7 @@ def make_certificates(env, config) -> Certificates:
     buffer, safe_margin = config.barrier_buffer, config.barrier_safe_margin
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
-    b_features = standardised(getattr(env, "barrier_features", features), domain_low, domain_high)
+    b_features = standardised(pieces.barrier_features or features, domain_low, domain_high)
     probes = _probe_actions(m)
     motion = motion_model(env)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]

@@ -102,7 +102,7 @@ class Config:
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
     # experience-labelled barrier: gradient steps of L_CBF alone per iteration, on top of the
     # joint steps (it has no pretraining; its replay grows every iteration)
-    cert_extra_steps: int = 64
+    cert_extra_steps: int = 256
     replay_size: int = 8192  # capacity of each labelled-state buffer (domain, visited)
     replay_perturb: float = 0.02  # jitter around visited states, as a fraction of the domain
     barrier_eps: float = 0.02  # classification margin
@@ -116,6 +116,10 @@ class Config:
     # experience labels: the policy's own (mean) action as one more probe (measured, not the
     # default: docs/dev-notes.md)
     feedback_probe: bool = False
+    # experience-labelled barrier: a proposal the barrier's condition would change still passes
+    # where the env's own step verifies it (after it, some probe held for label_horizon steps
+    # meets no cost): a model-predictive shield with the probes as backups (docs/method.md 4b)
+    verify_proposals: bool = False
     lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
 
     # ------------------------------------------------------------ validation

@@ -64,6 +64,7 @@ from flax import struct
 from nblc_jax.certificates import BarrierNet
 from nblc_jax.filter import box_probes
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
+from nblc_jax.protocol import EnvProtocol
 
 Array = jax.Array
 UNSAFE_WEIGHT = 10.0  # unsafe states are few; their term must win near the boundary
@@ -217,16 +218,7 @@ class ExperienceCertificates(NamedTuple):
     update_buffers: Callable[..., ExperienceBuffers]
     sample_batch: Callable[[Array, ExperienceBuffers], dict[str, Array]]
     barrier_loss: Callable[..., tuple[Array, dict[str, Array]]]
-
-
-MODEL_PIECES = ("constraint", "cert_state", "state_size", "cert_domain", "dt")
-
-
-def has_model(env) -> bool:
-    """Whether the env provides what the model-labelled barrier needs (envs/README.md)."""
-    return all(hasattr(env, p) for p in MODEL_PIECES) and (
-        hasattr(env, "dynamics") or hasattr(env, "integrate")
-    )
+    escapes: Callable[[Any], Array]  # one env state -> 1.0 where a probe leaves it cost-free
 
 
 def resolve_source(choice: str, env) -> str:
@@ -234,7 +226,7 @@ def resolve_source(choice: str, env) -> str:
     has the model's pieces."""
     if choice != "auto":
         return choice
-    return "model" if has_model(env) else "experience"
+    return "model" if EnvProtocol.of(env).has_model else "experience"
 
 
 def cert_source(config, env) -> str:
@@ -244,7 +236,8 @@ def cert_source(config, env) -> str:
 
 def discrete_rate(env, config) -> float:
     """lam = min(1, cbf_alpha * dt), dt the env's step length (Brax and Playground envs have one)."""
-    dt = float(getattr(env, "dt", 0.05))
+    dt = EnvProtocol.of(env).dt
+    dt = 0.05 if dt is None else float(dt)
     return min(1.0, config.cbf_alpha * dt)
 
 
@@ -253,10 +246,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
 
     The env needs only the Brax members and a cost; `cert_state` is used where it exists.
     """
-    if hasattr(env, "cert_state"):
-        observe = env.cert_state
-    else:
-        observe = lambda state: state.obs  # noqa: E731
+    observe = EnvProtocol.of(env).cert_state or (lambda state: state.obs)
     reset_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     n = int(jax.eval_shape(observe, reset_shape).shape[0])
     probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
@@ -366,8 +356,13 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         }
         return loss, metrics
 
+    def escapes(x):
+        """1.0 where some probe action held for label_horizon steps from x meets no cost."""
+        return jnp.max(probe_rollouts(env.step, observe, x, probes, config.label_horizon)[1])
+
     return ExperienceCertificates(
-        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss
+        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss,
+        escapes,
     )
 
 

@@ -1,4 +1,5 @@
-"""PPO's advantage estimator and losses, on time-major arrays [T, ...] (callers vmap or broadcast).
+"""PPO's advantage estimator and losses, on time-major arrays [T, ...] (callers vmap or broadcast),
+and the trainer's losses (`ppo_loss`, `joint_loss`: paper Eq. 7) as pure functions.
 
 Names follow rlax: r_t, v_t (value of s_t), v_tp1 (value of the true next state s_{t+1}, before
 any auto-reset), term_t (episode terminated at t+1), done_t (terminated or truncated at t+1).
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from nblc_jax.networks import gaussian_entropy, gaussian_log_prob
 
 
 def gae(
@@ -62,3 +65,74 @@ def value_loss(v: jax.Array, target: jax.Array) -> jax.Array:
 
 def normalize_advantages(adv: jax.Array) -> jax.Array:
     return (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+
+
+# ---------------------------------------------------------------------------- the trainer's losses
+# Pure functions of (parameters, minibatch); `make_trainer` binds the keyword-only arguments (the
+# networks and hyperparameters) with functools.partial. A minibatch `mb` is a dict of arrays of
+# leading shape (B,): obs (B, o), a_raw (B, m), logp, adv, target, and with the Lagrangian adv_c
+# and target_c; with certificates also s, s_next, s_goal (B, n) and a_exec (B, m).
+Loss = tuple[jax.Array, dict[str, jax.Array]]  # (scalar loss, metrics)
+
+
+def ppo_loss(
+    params: dict, stats, mb: dict, lagrange_value: jax.Array, *,
+    policy_net, value_net, normalize_obs, clip_eps: float | None, config, lagrangian: bool,
+) -> Loss:
+    """L_PPO = L_clip + value_coef L_V - entropy_coef H on the minibatch `mb`.
+
+    log pi is that of the stored proposal a_raw under params["policy"] (the ratio
+    rho = exp(log pi - mb["logp"])), observations normalised by `normalize_obs(stats, obs)`.
+    With the Lagrangian, the advantage is (A - lambda (A_c - mean A_c)) / (1 + lambda) and the
+    cost value's loss is added. clip_eps=None is PPO without its clipping (the ablation);
+    `ppo/clip_fraction` still counts |rho - 1| > config.clip_eps.
+    """
+    obs = normalize_obs(stats, mb["obs"])
+    mean, log_std = policy_net.apply(params["policy"], obs)
+    logp = gaussian_log_prob(mb["a_raw"], mean, log_std)
+    adv = mb["adv"]
+    if config.normalize_advantage:
+        adv = normalize_advantages(adv)
+    if lagrangian:
+        adv_c = mb["adv_c"] - jnp.mean(mb["adv_c"])
+        adv = (adv - lagrange_value * adv_c) / (1.0 + lagrange_value)
+    l_pi = clipped_surrogate(logp, mb["logp"], adv, clip_eps)
+    l_v = value_loss(value_net.apply(params["value"], obs), mb["target"])
+    entropy = gaussian_entropy(log_std)
+    total = l_pi + config.value_coef * l_v - config.entropy_coef * entropy
+    ratio = jnp.exp(logp - mb["logp"])
+    metrics = {
+        "ppo/policy_loss": l_pi,
+        "ppo/value_loss": l_v,
+        "ppo/entropy": entropy,
+        "ppo/approx_kl": jnp.mean((ratio - 1.0) - (logp - mb["logp"])),
+        "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
+    }
+    if lagrangian:
+        l_vc = value_loss(value_net.apply(params["cost_value"], obs), mb["target_c"])
+        total = total + config.value_coef * l_vc
+        metrics["ppo/cost_value_loss"] = l_vc
+    return total, metrics
+
+
+def joint_loss(
+    params: dict, stats, mb: dict, cert_batch, lagrange_value: jax.Array, *,
+    ppo, barrier_term=None, lyapunov_term=None, lambda_b: float = 1.0, lambda_l: float = 1.0,
+) -> Loss:
+    """Paper Eq. 7: L = L_PPO + lambda_b L_CBF + lambda_l L_Lyap, on disjoint parameters.
+
+    ppo(params, stats, mb, lagrange_value) is L_PPO (`ppo_loss`, bound);
+    barrier_term(params, mb, cert_batch) and lyapunov_term(params, mb) give L_CBF and L_Lyap
+    with their metrics (None: the term is absent). The metrics are ppo's, the terms' and
+    "barrier/loss", "lyapunov/loss".
+    """
+    total, metrics = ppo(params, stats, mb, lagrange_value)
+    if barrier_term is not None:
+        l_b, mb_metrics = barrier_term(params, mb, cert_batch)
+        total = total + lambda_b * l_b
+        metrics.update(mb_metrics, **{"barrier/loss": l_b})
+    if lyapunov_term is not None:
+        l_l, mb_metrics = lyapunov_term(params, mb)
+        total = total + lambda_l * l_l
+        metrics.update(mb_metrics, **{"lyapunov/loss": l_l})
+    return total, metrics

@@ -19,10 +19,11 @@ import jax
 import jax.numpy as jnp
 
 from nblc_jax.filter import cbf_project, clf_project, condition_in_action, step_project, unfiltered_info
+from nblc_jax.protocol import EnvProtocol
 
 
 def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
-    degree = getattr(env, "constraint_relative_degree", 1)
+    degree = EnvProtocol.of(env).constraint_relative_degree
     if degree == 1:
         return env.constraint
     if degree != 2:
@@ -44,7 +45,7 @@ DISCRETE_ITERS = 3  # linearise-and-project rounds for the (nonlinear) discrete-
 def motion_model(env, iters: int = 1) -> dict:
     """How the conditions see the env's motion: its continuous-time `dynamics` when it has them,
     else the discrete-time condition through its differentiable `integrate` step."""
-    if hasattr(env, "dynamics"):
+    if EnvProtocol.of(env).dynamics is not None:
         return {"dynamics": env.dynamics, "step": None, "dt": None, "iters": iters}
     return {"dynamics": None, "step": env.integrate, "dt": env.dt, "iters": max(iters, DISCRETE_ITERS)}
 
@@ -55,7 +56,8 @@ def make_action_filter(config, env, certs, spec=None):
         return None
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
-    goal_mask = getattr(env, "goal_mask", None)
+    pieces = EnvProtocol.of(env)
+    goal_mask = pieces.goal_mask
     motion = motion_model(env, config.filter_iters)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
 
@@ -90,7 +92,7 @@ def make_action_filter(config, env, certs, spec=None):
             V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
             slack_penalty=penalty, mode=config.filter_mode,
             iters=motion["iters"], margin=config.cbf_margin, step=motion["step"], dt=motion["dt"],
-            backup=getattr(env, "backup_action", None),
+            backup=pieces.backup_action,
         )
 
     def passthrough(a_nom):
@@ -110,8 +112,13 @@ def make_step_filter(config, env, xcerts):
     `config.arm_accuracy`. With `config.lost_passes`, where no candidate keeps the condition and
     h(x) <= 0 the proposal passes too: the barrier says the state is lost and offers no
     recovery, so the policy (which also learns from the cost) acts, not the candidate of
-    largest c on a barrier that is wrong there.
+    largest c on a barrier that is wrong there. With `config.verify_proposals` the proposal
+    also passes where the env's own step verifies it: x' = step(x, a_nom) has no cost and some
+    probe action held for label_horizon steps from x' meets none (`xcerts.escapes`), the label
+    that the barrier is trained to reproduce, read off the simulator instead.
     """
+    from nblc_jax.experience import state_cost  # experience builds on this module
+
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
 
@@ -128,6 +135,12 @@ def make_step_filter(config, env, xcerts):
             a = jnp.where(lost, a_nom, a)
             info = {**info, "intervened": jnp.where(lost, 0.0, info["intervened"]),
                     "correction": jnp.where(lost, 0.0, info["correction"])}
+        if config.verify_proposals:  # the simulator overrules the barrier where it can
+            x_next = env.step(x, a_nom)
+            verified = (state_cost(x_next) <= 0) & (xcerts.escapes(x_next) > 0)
+            a = jnp.where(verified, a_nom, a)
+            info = {**info, "intervened": jnp.where(verified, 0.0, info["intervened"]),
+                    "correction": jnp.where(verified, 0.0, info["correction"])}
         info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
         return jnp.where(armed, a, a_nom), info
 

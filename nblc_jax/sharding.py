@@ -85,6 +85,11 @@ def shard_seeds(keys: jax.Array, mesh: Mesh) -> jax.Array:
     return jax.device_put(keys, NamedSharding(mesh, P(SEED_AXIS)))
 
 
+def replicated(mesh: Mesh) -> NamedSharding:
+    """The sharding of a value every device holds whole (a scalar flag, say)."""
+    return NamedSharding(mesh, P())
+
+
 def seed_shardings(tree: Any, axes: Any, mesh: Mesh) -> Any:
     """Shardings for a vmapped-over-seeds pytree: leaves under an `axes` entry of 0 split over
     the "seed" axis, those under None replicated. `axes` is a prefix of `tree` (for a training

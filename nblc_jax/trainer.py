@@ -1,18 +1,22 @@
 """PPO and its safe variants as pure functions: `make_train(config, env) -> train(key)`.
 
-One iteration (all inside jit, vmappable over seeds):
+One iteration (all inside jit, vmappable over seeds), in the named stages of `make_trainer`:
 
-  1. rollout: lax.scan over `unroll_length` steps of `num_envs` vmapped envs. The policy proposes
-     a_raw ~ pi(.|o); a_nom = clip(a_raw, -1, 1); the safety filter (if any) maps a_nom to
-     a_exec, which the env executes. Envs that end an episode restart from a fresh reset state
-     drawn for this rollout (see `_rollout`).
-  2. GAE on the env reward minus the filter-correction penalty, bootstrapping truncated
-     episodes from the value of their true final observation.
-  3. `num_epochs` passes of `num_minibatches` minibatches of the joint loss (paper Eq. 7)
+  1. rollout (`collect`): lax.scan over `unroll_length` steps of `num_envs` vmapped envs, each
+     the step that evaluation uses too (`env_step`: the policy proposes a_raw ~ pi(.|o);
+     a_nom = clip(a_raw, -1, 1); the safety filter (if any) maps a_nom to a_exec, which the env
+     executes). Envs that end an episode restart from a fresh reset state drawn for this rollout.
+  2. `advantages`: GAE on the env reward minus the filter-correction penalty, bootstrapping
+     truncated episodes from the value of their true final observation (and on the cost, with
+     the Lagrange multiplier's step, where the algorithm has one).
+  3. `refresh_buffers`: the learned barrier's training data take in this rollout's states.
+  4. `update`: `num_epochs` passes of `num_minibatches` minibatches of the joint loss (paper
+     Eq. 7, `losses.joint_loss`)
          L = L_PPO + lambda_b L_CBF + lambda_l L_Lyap,
      one gradient step on all networks per minibatch; L_PPO uses log-probs of the stored a_raw.
-  4. the observation statistics absorb this rollout's observations (after the update, so the
-     data of an iteration is collected and trained on under the same normalisation).
+  5. `count` the totals; the observation statistics absorb this rollout's observations (after
+     the update, so the data of an iteration is collected and trained on under the same
+     normalisation).
 
 Every `iters_per_eval` iterations (`run_chunk`) an evaluation; with `keep_best` each seed keeps
 the parameters of its best evaluation (`Best`, `metrics.better_evaluation`), which `selected`
@@ -45,8 +49,9 @@ from nblc_jax.experience import (
 from nblc_jax.config import Config
 from nblc_jax.filter import unfiltered_info
 from nblc_jax.metrics import better_evaluation
-from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_entropy, gaussian_log_prob
+from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
+from nblc_jax.protocol import EnvProtocol, reports_goal
 from nblc_jax.safety_layer import make_action_filter, make_step_filter
 from nblc_jax.sharding import env_constraint
 
@@ -155,6 +160,27 @@ class Transition(NamedTuple):
     env_state: Any = None  # the State x_t itself (experience-labelled barrier only)
 
 
+class Action(NamedTuple):
+    """The policy's proposal and the filter's answer for a batch of env states (leading (E,))."""
+
+    a_raw: Array  # the sampled (or mean) proposal, unclipped: PPO's ratio is on it
+    logp: Array  # log pi(a_raw | o)
+    a_nom: Array  # clip(a_raw, -1, 1): what the filter is given
+    a_exec: Array  # what the env executes
+    filter_info: dict[str, Array]  # FILTER_KEYS
+    s: Array  # the certificates' view of the state, (E, n) or (E, 0)
+    s_goal: Array  # (E, n) or (E, 0)
+
+
+class EnvStep(NamedTuple):
+    """One step of a batch of envs under the policy and the filter: `act`, then env.step."""
+
+    action: Action
+    next_state: State  # env.step(state, a_exec), before any auto-reset
+    cost: Array  # (E,) the step's cost
+    reached: Array  # (E,) the goal metric (zeros on an env without one)
+
+
 class Trainer(NamedTuple):
     """The pieces of a training run; `make_train` composes them into one function."""
 
@@ -165,17 +191,15 @@ class Trainer(NamedTuple):
     run_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
     metrics: Callable[[TrainState], dict[str, Any]]  # evaluation and totals at a state
     collect: Callable[[TrainState, Array], tuple[EnvCarry, Transition]]
-    act: Callable[..., tuple[Array, ...]]
+    act: Callable[..., Action]
+    env_step: Callable[..., EnvStep]  # (ts, state, key or None): act, then env.step
     selected: Callable[[TrainState], TrainState]  # the state with its best evaluation's parameters
+    train_iters: Callable[[TrainState], TrainState]  # run_chunk's iterations alone
+    close_chunk: Callable[..., tuple[TrainState, dict[str, Array]]]  # (ts, evaluation) -> run_chunk's output
 
 
 # ---------------------------------------------------------------------------- env helpers
 env_cost = state_cost  # the per-step cost of a (batched) state: info['cost'], else metrics['cost'], else 0
-
-
-def has_goal_metric(env: Env) -> bool:
-    shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    return "reached" in shape.metrics
 
 
 def effective_spec(config: Config, env: Env):
@@ -183,7 +207,7 @@ def effective_spec(config: Config, env: Env):
     and when the barrier is learned from experience (V needs the env's model); the Lagrangian on
     the cost is on with such a barrier, or as `config.lagrangian` says."""
     spec = config.spec
-    if spec.lyapunov is not None and not hasattr(env, "goal_state"):
+    if spec.lyapunov is not None and EnvProtocol.of(env).goal_state is None:
         spec = dataclasses.replace(spec, lyapunov=None)
     experience = spec.learns_barrier and cert_source(config, env) == "experience"
     if experience:
@@ -195,16 +219,17 @@ def effective_spec(config: Config, env: Env):
     return spec
 
 
-def _cert_state(env, state: State) -> Array:
-    if hasattr(env, "cert_state"):
-        return jax.vmap(env.cert_state)(state)
-    return jnp.zeros(state.reward.shape + (0,))
+def _vmapped_or_empty(piece, state: State) -> Array:
+    """A protocol piece State -> (n,) over a batch of states, or (E, 0) where it is missing."""
+    if piece is None:
+        return jnp.zeros(state.reward.shape + (0,))
+    return jax.vmap(piece)(state)
 
 
-def _goal_state(env, state: State) -> Array:
-    if hasattr(env, "goal_state"):
-        return jax.vmap(env.goal_state)(state)
-    return jnp.zeros(state.reward.shape + (0,))
+def eval_key(ts: TrainState) -> Array:
+    """The key of the evaluation that closes a chunk: fold_in gives it a stream apart from the
+    iterations' splits."""
+    return jax.random.fold_in(ts.key, EVAL_STREAM)
 
 
 def _where_done(done: Array, fresh, current):
@@ -240,7 +265,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         certs = make_certificates(env, config) if uses_certs else None
         action_filter = make_action_filter(config, env, certs, spec)
     clip_eps = config.clip_eps if spec.clip else None
-    track_goal = has_goal_metric(env)
+    track_goal = reports_goal(env)
+    pieces = EnvProtocol.of(env)
 
     def filter_view(bufs):
         """What the filter reads of the certificate buffers (`Best.filter_view`)."""
@@ -262,15 +288,14 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         """What the certificates see of a batch of env states: (E, n), or (E, 0) without any."""
         if experience:
             return jax.vmap(xcerts.observe)(state)
-        return _cert_state(env, state)
+        return _vmapped_or_empty(pieces.cert_state, state)
 
     def act(params, stats, state: State, key: Array | None, iteration=None, cert_buffers=None):
         """Policy proposal and filtered action for a batch of env states.
 
         key=None acts deterministically (the mean); iteration (default: past every warm-up)
         gates the soft Lyapunov term; cert_buffers (the experience-labelled barrier's, for its
-        input statistics) is needed by that barrier's filter only. Returns (a_raw, logp, a_nom,
-        a_exec, filter_info, s, s_goal).
+        input statistics) is needed by that barrier's filter only.
         """
         mean, log_std = policy_net.apply(params["policy"], norm(stats, state.obs))
         if key is None:
@@ -279,18 +304,27 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             a_raw = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         logp = gaussian_log_prob(a_raw, mean, log_std)
         a_nom = jnp.clip(a_raw, -1.0, 1.0)
-        s, s_goal = observe(state), _goal_state(env, state)
+        s, s_goal = observe(state), _vmapped_or_empty(pieces.goal_state, state)
         if experience:
             a_exec, info = jax.vmap(step_filter, in_axes=(None, None, 0, 0))(
                 params["barrier"], cert_buffers, state, a_nom
             )
-            return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
-        if action_filter is None:
-            info = jax.vmap(lambda _: unfiltered_info())(a_nom)
-            return a_raw, logp, a_nom, a_nom, {k: info[k] for k in FILTER_KEYS}, s, s_goal
-        on = jnp.ones(()) if iteration is None else lyap_on(iteration)
-        a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0, None))(params, s, a_nom, s_goal, on)
-        return a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal
+        elif action_filter is None:
+            a_exec, info = a_nom, jax.vmap(lambda _: unfiltered_info())(a_nom)
+        else:
+            on = jnp.ones(()) if iteration is None else lyap_on(iteration)
+            a_exec, info = jax.vmap(action_filter, in_axes=(None, 0, 0, 0, None))(
+                params, s, a_nom, s_goal, on
+            )
+        return Action(a_raw, logp, a_nom, a_exec, {k: info[k] for k in FILTER_KEYS}, s, s_goal)
+
+    def env_step(ts: TrainState, state: State, key: Array | None) -> EnvStep:
+        """The step that training and evaluation share: act (key=None: the mean), then execute
+        a_exec in every env."""
+        action = act(ts.params, ts.obs_stats, state, key, ts.iteration, ts.cert_buffers)
+        nstate = jax.vmap(env.step)(state, action.a_exec)
+        reached = nstate.metrics["reached"] if track_goal else jnp.zeros_like(nstate.reward)
+        return EnvStep(action, nstate, env_cost(nstate), reached)
 
     def mean_action(ts: TrainState) -> Callable[[State], Array]:
         """The policy's deterministic action on one env state: the experience labels' feedback
@@ -312,26 +346,22 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         k_reset, k_steps = jax.random.split(key)
         fresh = shard(jax.vmap(env.reset)(jax.random.split(k_reset, E)), E)
 
-        def step(carry: EnvCarry, k):
+        def rollout_step(carry: EnvCarry, k):
             state = carry.state
-            a_raw, logp, a_nom, a_exec, finfo, s, s_goal = act(
-                ts.params, ts.obs_stats, state, k, ts.iteration, ts.cert_buffers
-            )
-            nstate = jax.vmap(env.step)(state, a_exec)
-            cost = env_cost(nstate)
+            st = env_step(ts, state, k)
+            a, nstate, cost = st.action, st.next_state, st.cost
             steps = carry.steps + 1
             term = nstate.done.astype(jnp.float32)
             trunc = (steps >= config.episode_length).astype(jnp.float32) * (1.0 - term)
             done = jnp.maximum(term, trunc)
             ep_return = carry.ep_return + nstate.reward
             ep_cost = carry.ep_cost + cost
-            reached = nstate.metrics["reached"] if track_goal else jnp.zeros_like(done)
-            correction2 = jnp.sum((a_exec - a_nom) ** 2, axis=-1)
+            correction2 = jnp.sum((a.a_exec - a.a_nom) ** 2, axis=-1)
             tr = Transition(
                 obs=state.obs,
                 next_obs=nstate.obs,
-                a_raw=a_raw,
-                logp=logp,
+                a_raw=a.a_raw,
+                logp=a.logp,
                 reward=nstate.reward,
                 train_reward=nstate.reward - config.correction_penalty * correction2,
                 cost=cost,
@@ -339,12 +369,12 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
                 done=done,
                 ep_return_done=done * ep_return,
                 ep_cost_done=done * ep_cost,
-                reached_done=done * reached,
-                s=s,
+                reached_done=done * st.reached,
+                s=a.s,
                 s_next=observe(nstate),
-                s_goal=s_goal,
-                a_exec=a_exec,
-                filter_info=finfo,
+                s_goal=a.s_goal,
+                a_exec=a.a_exec,
+                filter_info=a.filter_info,
                 env_state=state if experience else None,
             )
             nstate = nstate.replace(done=jnp.zeros_like(nstate.done))
@@ -356,59 +386,31 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             )
             return shard(new, E), shard(tr, E)
 
-        return jax.lax.scan(step, ts.env, jax.random.split(k_steps, T))
+        return jax.lax.scan(rollout_step, ts.env, jax.random.split(k_steps, T))
 
     # ------------------------------------------------------------------ losses
-    def ppo_loss(params, stats, mb, lagrange_value):
-        obs = norm(stats, mb["obs"])
-        mean, log_std = policy_net.apply(params["policy"], obs)
-        logp = gaussian_log_prob(mb["a_raw"], mean, log_std)
-        adv = mb["adv"]
-        if config.normalize_advantage:
-            adv = losses.normalize_advantages(adv)
-        if spec.lagrangian:
-            adv_c = mb["adv_c"] - jnp.mean(mb["adv_c"])
-            adv = (adv - lagrange_value * adv_c) / (1.0 + lagrange_value)
-        l_pi = losses.clipped_surrogate(logp, mb["logp"], adv, clip_eps)
-        l_v = losses.value_loss(value_net.apply(params["value"], obs), mb["target"])
-        entropy = gaussian_entropy(log_std)
-        total = l_pi + config.value_coef * l_v - config.entropy_coef * entropy
-        ratio = jnp.exp(logp - mb["logp"])
-        metrics = {
-            "ppo/policy_loss": l_pi,
-            "ppo/value_loss": l_v,
-            "ppo/entropy": entropy,
-            "ppo/approx_kl": jnp.mean((ratio - 1.0) - (logp - mb["logp"])),
-            "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
-        }
-        if spec.lagrangian:
-            l_vc = losses.value_loss(value_net.apply(params["cost_value"], obs), mb["target_c"])
-            total = total + config.value_coef * l_vc
-            metrics["ppo/cost_value_loss"] = l_vc
-        return total, metrics
-
-    def joint_loss(params, stats, mb, cert_batch, lagrange_value):
-        """Paper Eq. 7: L_PPO + lambda_b L_CBF + lambda_l L_Lyap, on disjoint parameters."""
-        total, metrics = ppo_loss(params, stats, mb, lagrange_value)
-        k = min(config.cert_transitions, config.minibatch_size)  # minibatches are shuffled
-        if experience:
-            l_b, mb_metrics = xcerts.barrier_loss(params["barrier"], *cert_batch)
-            total = total + config.lambda_b * l_b
-            metrics.update(mb_metrics, **{"barrier/loss": l_b})
-        elif spec.learns_barrier:
-            l_b, mb_metrics = certs.barrier_loss(
-                params["barrier"], *cert_batch, mb["s"][:k], mb["a_exec"][:k]
+    ppo_loss = functools.partial(
+        losses.ppo_loss, policy_net=policy_net, value_net=value_net, normalize_obs=norm,
+        clip_eps=clip_eps, config=config, lagrangian=spec.lagrangian,
+    )
+    k_cert = min(config.cert_transitions, config.minibatch_size)  # minibatches are shuffled
+    barrier_term = lyapunov_term = None
+    if experience:
+        def barrier_term(params, mb, cert_batch):
+            return xcerts.barrier_loss(params["barrier"], *cert_batch)
+    elif spec.learns_barrier:
+        def barrier_term(params, mb, cert_batch):
+            return certs.barrier_loss(params["barrier"], *cert_batch, mb["s"][:k_cert], mb["a_exec"][:k_cert])
+    if spec.learns_lyapunov:
+        def lyapunov_term(params, mb):
+            return certs.lyapunov_loss(
+                params["lyapunov"], mb["s"][:k_cert], mb["s_next"][:k_cert], mb["s_goal"][:k_cert],
+                jnp.ones(k_cert),
             )
-            total = total + config.lambda_b * l_b
-            metrics.update(mb_metrics, **{"barrier/loss": l_b})
-        if spec.learns_lyapunov:
-            l_l, mb_metrics = certs.lyapunov_loss(
-                params["lyapunov"], mb["s"][:k], mb["s_next"][:k], mb["s_goal"][:k],
-                jnp.ones(k),
-            )
-            total = total + config.lambda_l * l_l
-            metrics.update(mb_metrics, **{"lyapunov/loss": l_l})
-        return total, metrics
+    joint_loss = functools.partial(
+        losses.joint_loss, ppo=ppo_loss, barrier_term=barrier_term, lyapunov_term=lyapunov_term,
+        lambda_b=config.lambda_b, lambda_l=config.lambda_l,
+    )
 
     # Two optimisers on disjoint parameter groups: the gradient of Eq. 7 with respect to each
     # group is that of its own terms, so one joint step equals one step of each.
@@ -457,7 +459,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         if not config.cert_extra_steps:
             return params, opt_state
 
-        def step(carry, k):
+        def barrier_step(carry, k):
             params, opt_state = carry
             batch = xcerts.sample_batch(k, bufs)
 
@@ -469,7 +471,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             return ({**params, **cert}, {**opt_state, "cert": cert_state}), None
 
         keys = jax.random.split(jax.random.fold_in(key, 1), config.cert_extra_steps)
-        return jax.lax.scan(step, (params, opt_state), keys)[0]
+        return jax.lax.scan(barrier_step, (params, opt_state), keys)[0]
 
     # ------------------------------------------------------------------ init
     def pretrain_certificates(params, key, bufs):
@@ -484,7 +486,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             return params
         tx = optax.adam(config.cert_lr)
 
-        def step(carry, k):
+        def pretrain_step(carry, k):
             p, opt = carry
             grads = jax.grad(lambda p: certs.barrier_loss(p, *certs.sample_batch(k, bufs, False))[0])(p)
             updates, opt = tx.update(grads, opt, p)
@@ -492,7 +494,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         p = params["barrier"]
         (p, _), _ = jax.lax.scan(
-            step, (p, tx.init(p)), jax.random.split(key, config.cert_pretrain_steps)
+            pretrain_step, (p, tx.init(p)), jax.random.split(key, config.cert_pretrain_steps)
         )
         return {**params, "barrier": p}
 
@@ -511,8 +513,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             start = jax.tree.map(
                 lambda a, b: jnp.where(n == 0, a, b), first, certs.init(k_new)["barrier"]
             )
-            k = jnp.where(n == 0, key, k_pre)  # the first draw pretrains as it always did
-            p = pretrain_certificates({"barrier": start}, k, bufs)["barrier"]
+            k_draw = jnp.where(n == 0, key, k_pre)  # the first draw pretrains as it always did
+            p = pretrain_certificates({"barrier": start}, k_draw, bufs)["barrier"]
             frac = certs.certified(p, bufs.domain)
             better = frac > best_frac
             best = jax.tree.map(lambda a, b: jnp.where(better, a, b), p, best)
@@ -580,10 +582,14 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return jax.eval_shape(one, ts.replace(loss_metrics=None))
 
     # ------------------------------------------------------------------ one iteration
-    def iteration(ts: TrainState) -> TrainState:
-        key, k_roll, k_sgd, k_rep = jax.random.split(ts.key, 4)
-        env_carry, traj = collect(ts, k_roll)
+    # Its stages, in order: rollout (`collect`), advantages, certificate buffers, update epochs,
+    # totals. Batch arrays are flattened to (T E, ...) between the advantages and the update.
+    def flatten(tree):
+        return jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), tree)
 
+    def advantages(ts: TrainState, traj: Transition):
+        """GAE on the trained reward (and, with the Lagrangian, on the cost, with lambda's step):
+        (the update's data, flattened to (T E, ...), and the new LagrangeState or None)."""
         def values(net_params):
             v = value_net.apply(net_params, norm(ts.obs_stats, traj.obs))
             v_next = value_net.apply(net_params, norm(ts.obs_stats, traj.next_obs))
@@ -597,13 +603,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         data = {"obs": traj.obs, "a_raw": traj.a_raw, "logp": traj.logp, "adv": adv, "target": target}
         if uses_certs:
             data.update(s=traj.s, s_next=traj.s_next, s_goal=traj.s_goal, a_exec=traj.a_exec)
-        if experience:
-            _, safe, danger = jax.vmap(
-                lambda c, te, d: cost_labels(c, te, d, config.label_horizon), in_axes=1, out_axes=1
-            )(traj.cost, traj.term, traj.done)
-            x_flat = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), traj.env_state)
         lagrange = ts.lagrange
-        lagrange_value = jnp.zeros(())
         if spec.lagrangian:
             vc, vc_next = values(ts.params["cost_value"])
             adv_c, target_c = losses.gae(
@@ -611,28 +611,35 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             )
             data.update(adv_c=adv_c, target_c=target_c)
             lagrange = _update_lagrange(ts.lagrange, traj)
-            lagrange_value = lagrange.value
-        flat = shard(jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), data), T * E)
+        return shard(flatten(data), T * E), lagrange
 
-        # One shuffle of the batch per epoch, drawn up front.
-        epoch_keys = jax.random.split(k_sgd, config.num_epochs)
-        k_perm, k_mb = jnp.moveaxis(jax.vmap(jax.random.split)(epoch_keys), 1, 0)
-        perms = jax.vmap(lambda k: jax.random.permutation(k, T * E))(k_perm)
-
+    def refresh_buffers(ts: TrainState, traj: Transition, flat, perm, key):
+        """The certificate buffers with this rollout's states: the experience barrier's labelled
+        transitions (`cost_labels`), or a uniform draw of the visited states for the model
+        barrier; None without a learned barrier."""
         bufs = ts.cert_buffers
         if experience:
+            _, safe, danger = jax.vmap(
+                lambda c, te, d: cost_labels(c, te, d, config.label_horizon), in_axes=1, out_axes=1
+            )(traj.cost, traj.term, traj.done)
             rollout = {
-                "env_state": x_flat, "s": flat["s"], "s_next": flat["s_next"],
+                "env_state": flatten(traj.env_state), "s": flat["s"], "s_next": flat["s_next"],
                 "a_exec": flat["a_exec"], "cost": traj.cost.reshape(T * E),
                 "safe": safe.reshape(T * E), "danger": danger.reshape(T * E),
             }
-            bufs = xcerts.update_buffers(bufs, k_rep, rollout, perms[0], policy=mean_action(ts))
-        elif bufs is not None:
+            return xcerts.update_buffers(bufs, key, rollout, perm, policy=mean_action(ts))
+        if bufs is not None:
             # The first epoch's shuffle also picks the visited states that join the barrier's
             # buffer: a uniform draw without replacement, at no cost of its own (a shuffle of
             # the batch is a sort, which on CPU costs as much as several minibatch steps).
             n_new = min(T * E, config.replay_size // 32)
-            bufs = certs.update_buffers(bufs, k_rep, flat["s"][perms[0, :n_new]])
+            return certs.update_buffers(bufs, key, flat["s"][perm[:n_new]])
+        return bufs
+
+    def update(ts: TrainState, flat, perms, k_mb, bufs, k_rep, lagrange_value):
+        """`num_epochs` shuffled passes over the batch: the joint loss (Eq. 7) in the first
+        `cert_epochs`, L_PPO alone after, preceded for the experience barrier by its
+        barrier-only steps. Returns (params, opt_state, metrics averaged over the steps)."""
         params0, opt0 = ts.params, ts.opt_state
         if experience:
             params0, opt0 = barrier_steps(params0, opt0, bufs, k_rep)
@@ -677,17 +684,12 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             carry, ppo_metrics = jax.lax.scan(functools.partial(epoch, False), carry, xs)
             metrics = {**ppo_metrics, **{k: v for k, v in metrics.items() if k not in ppo_metrics}}
         params, opt_state = carry
-        metrics = jax.tree.map(jnp.mean, metrics)
-        if experience:  # what arms the filter (`arm_accuracy`)
-            bufs = bufs.replace(accuracy=jnp.minimum(
-                metrics["barrier/safe_accuracy"], metrics["barrier/unsafe_accuracy"]))
-        if spec.lagrangian:
-            metrics["lagrange/lambda"] = lagrange.value
-            metrics["lagrange/episode_cost"] = lagrange.episode_cost
+        return params, opt_state, jax.tree.map(jnp.mean, metrics)
 
+    def count(totals: Totals, traj: Transition) -> Totals:
+        """The training counters after this rollout."""
         info = traj.filter_info
-        totals = ts.totals
-        totals = Totals(
+        return Totals(
             env_steps=totals.env_steps + T * E,
             cost_steps=totals.cost_steps + jnp.sum(traj.cost > 0).astype(jnp.int32),
             episodes=totals.episodes + jnp.sum(traj.done).astype(jnp.int32),
@@ -699,6 +701,27 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             correction_sum=totals.correction_sum + jnp.sum(info["correction"]),
             barrier_redraws=totals.barrier_redraws,
         )
+
+    def iteration(ts: TrainState) -> TrainState:
+        """One rollout and the update on it (the module docstring's steps 1-4)."""
+        key, k_roll, k_sgd, k_rep = jax.random.split(ts.key, 4)
+        env_carry, traj = collect(ts, k_roll)
+        flat, lagrange = advantages(ts, traj)
+        lagrange_value = lagrange.value if spec.lagrangian else jnp.zeros(())
+
+        # One shuffle of the batch per epoch, drawn up front.
+        epoch_keys = jax.random.split(k_sgd, config.num_epochs)
+        k_perm, k_mb = jnp.moveaxis(jax.vmap(jax.random.split)(epoch_keys), 1, 0)
+        perms = jax.vmap(lambda k: jax.random.permutation(k, T * E))(k_perm)
+
+        bufs = refresh_buffers(ts, traj, flat, perms[0], k_rep)
+        params, opt_state, metrics = update(ts, flat, perms, k_mb, bufs, k_rep, lagrange_value)
+        if experience:  # what arms the filter (`arm_accuracy`)
+            bufs = bufs.replace(accuracy=jnp.minimum(
+                metrics["barrier/safe_accuracy"], metrics["barrier/unsafe_accuracy"]))
+        if spec.lagrangian:
+            metrics["lagrange/lambda"] = lagrange.value
+            metrics["lagrange/episode_cost"] = lagrange.episode_cost
         return TrainState(
             params=params,
             opt_state=opt_state,
@@ -708,7 +731,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             lagrange=lagrange,
             key=key,
             iteration=ts.iteration + 1,
-            totals=totals,
+            totals=count(ts.totals, traj),
             loss_metrics=metrics,
             best=ts.best,
         )
@@ -738,20 +761,16 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         acc0 = {k: zeros for k in ("return", "length", "cost", "cost_steps", "reached",
                                    "interventions", "infeasible", "correction")}
 
-        def step(carry, _):
+        def eval_step(carry, _):
             state, active, acc = carry
-            _, _, _, a_exec, finfo, _, _ = act(
-                ts.params, ts.obs_stats, state, None, ts.iteration, ts.cert_buffers
-            )
-            nstate = jax.vmap(env.step)(state, a_exec)
-            cost = env_cost(nstate)
-            reached = nstate.metrics["reached"] if track_goal else zeros
+            st = env_step(ts, state, None)
+            nstate, cost, finfo = st.next_state, st.cost, st.action.filter_info
             acc = {
                 "return": acc["return"] + active * nstate.reward,
                 "length": acc["length"] + active,
                 "cost": acc["cost"] + active * cost,
                 "cost_steps": acc["cost_steps"] + active * (cost > 0),
-                "reached": jnp.maximum(acc["reached"], active * reached),
+                "reached": jnp.maximum(acc["reached"], active * st.reached),
                 "interventions": acc["interventions"] + active * finfo["intervened"],
                 "infeasible": acc["infeasible"] + active * (1.0 - finfo["feasible"]),
                 "correction": acc["correction"] + active * finfo["correction"],
@@ -760,28 +779,40 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             return (nstate, active, acc), None
 
         (_, _, acc), _ = jax.lax.scan(
-            step, (state, jnp.ones(n), acc0), None, length=config.episode_length
+            eval_step, (state, jnp.ones(n), acc0), None, length=config.episode_length
         )
         return acc
 
-    def run_chunk(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
-        """`iters_per_eval` iterations, then one evaluation: the unit between checkpoints."""
-        ts = jax.lax.fori_loop(0, config.iters_per_eval, lambda _, t: iteration(t), ts)
-        metrics = chunk_metrics(ts)
+    def train_iters(ts: TrainState) -> TrainState:
+        """`iters_per_eval` iterations: a chunk without its evaluation."""
+        return jax.lax.fori_loop(0, config.iters_per_eval, lambda _, t: iteration(t), ts)
+
+    def close_chunk(ts: TrainState, ev: dict[str, Array], candidate=True) -> tuple[TrainState, dict[str, Array]]:
+        """The chunk's metrics from its evaluation `ev` (of `evaluate(ts, eval_key(ts))`), and
+        ts with keep_best's candidate updated by it where `candidate` (a bool, traced or not)."""
+        metrics = {"eval": ev, "totals": ts.totals, "loss": ts.loss_metrics}
         if config.keep_best:
-            ts = ts.replace(best=keep_best(ts, metrics["eval"]))
+            ts = ts.replace(best=keep_best(ts, ev, candidate))
         return ts, metrics
+
+    def run_chunk(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+        """`iters_per_eval` iterations, then one evaluation: the unit between checkpoints.
+
+        Equal to train_iters, evaluate and close_chunk in turn; the runner calls those three as
+        separate programs so that the evaluation is compiled once, not again inside the chunk."""
+        ts = train_iters(ts)
+        return close_chunk(ts, evaluate(ts, eval_key(ts)))
 
     # The filter as configured at the end of training (the soft Lyapunov term past its warm-up)
     # is the one the final evaluation runs, so only evaluations under it are candidates.
     settled_from = warmup_iters if spec.lyapunov == "soft" else 0
     cost_limit = config.cost_limit if spec.needs_cost else None
 
-    def keep_best(ts: TrainState, ev: dict[str, Array]) -> Best:
+    def keep_best(ts: TrainState, ev: dict[str, Array], candidate=True) -> Best:
         """ts.best, replaced by ts's parameters where the evaluation `ev` beats it."""
         ret, cost = jnp.mean(ev["return"]), jnp.mean(ev["cost"])
         wins = better_evaluation(ret, cost, ts.best.ret, ts.best.cost, cost_limit)
-        wins = wins & (ts.iteration >= settled_from)
+        wins = wins & (ts.iteration >= settled_from) & candidate
         new = Best(ts.params, ts.obs_stats, filter_view(ts.cert_buffers), ret, cost, ts.totals.env_steps)
         return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
 
@@ -798,11 +829,11 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return ts.replace(params=ts.best.params, obs_stats=ts.best.obs_stats, cert_buffers=bufs)
 
     def chunk_metrics(ts):
-        # fold_in gives the evaluation a key stream apart from the iterations' splits.
-        k_eval = jax.random.fold_in(ts.key, EVAL_STREAM)
-        return {"eval": evaluate(ts, k_eval), "totals": ts.totals, "loss": ts.loss_metrics}
+        return {"eval": evaluate(ts, eval_key(ts)), "totals": ts.totals, "loss": ts.loss_metrics}
 
-    return Trainer(config, init, iteration, evaluate, run_chunk, chunk_metrics, collect, act, selected)
+    return Trainer(config=config, init=init, iteration=iteration, evaluate=evaluate,
+                   run_chunk=run_chunk, metrics=chunk_metrics, collect=collect, act=act,
+                   env_step=env_step, selected=selected, train_iters=train_iters, close_chunk=close_chunk)
 
 
 def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
@@ -813,10 +844,13 @@ def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[
     trainer = make_trainer(config, env, mesh)
 
     def train(key: Array):
-        ts = trainer.init(key)
-        first = trainer.metrics(ts)
-        ts, rest = jax.lax.scan(lambda t, _: trainer.run_chunk(t), ts, None, length=config.num_evals)
-        metrics = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
-        return ts, metrics
+        # Evaluation i follows i chunks of iterations: the evaluation before training, then
+        # run_chunk num_evals times, written as one scan so that the program holds one copy of
+        # the evaluation (the env step and the filter compiled once, not twice).
+        def evaluation(ts, i):
+            ts = jax.lax.cond(i > 0, trainer.train_iters, lambda t: t, ts)
+            return trainer.close_chunk(ts, trainer.evaluate(ts, eval_key(ts)), i > 0)
+
+        return jax.lax.scan(evaluation, trainer.init(key), jnp.arange(config.num_evals + 1))
 
     return train

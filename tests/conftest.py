@@ -5,16 +5,25 @@ import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The CLI's compilation cache goes to a directory of this test session, not the user's cache.
-# The suite's own timings therefore include no entries from an earlier session.
+# The suite's own timings therefore include no entries from an earlier session. The process that
+# makes it (under xdist, the controller, whose workers inherit the variable) removes it at the end.
+_OWN_CACHE = None
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import tempfile
 
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="nblc-test-jax-cache-")
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="nblc-test-jax-cache-")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import pytest  # noqa: E402
 
 from nblc_jax.config import Config  # noqa: E402
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        import shutil
+
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def tiny_config(**overrides) -> Config:

@@ -1,5 +1,8 @@
 """GAE against an independent NumPy reference, and the PPO losses against hand computations."""
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -75,3 +78,77 @@ def test_value_loss_and_advantage_normalisation():
     z = losses.normalize_advantages(jnp.array([1.0, 2.0, 3.0, 6.0]))
     assert float(jnp.mean(z)) == pytest.approx(0.0, abs=1e-6)
     assert float(jnp.std(z)) == pytest.approx(1.0, abs=1e-4)
+
+
+class _Linear:
+    """A stand-in network with flax's `apply(params, obs)`: the policy's (obs W, log_std) or the
+    value's obs w, so that the trainer's losses can be computed by hand."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def apply(self, p, obs):
+        return (obs @ p["W"], p["log_std"]) if self.policy else obs @ p["w"]
+
+
+def _minibatch(rng, B=6, o=3, m=2):
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
+    params = {"policy": {"W": 0.3 * f(o, m), "log_std": 0.2 * f(m)}, "value": {"w": f(o)},
+              "cost_value": {"w": f(o)}}
+    mb = {"obs": f(B, o), "a_raw": f(B, m), "logp": f(B) - 2.0, "adv": f(B), "target": f(B),
+          "adv_c": f(B), "target_c": f(B)}
+    return params, mb
+
+
+def _np_logp(a, mean, log_std):
+    return np.sum(-0.5 * ((a - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
+
+
+@pytest.mark.parametrize("lagrangian,clip", [(False, 0.2), (True, 0.2), (False, None)])
+def test_ppo_loss_on_a_hand_built_minibatch(lagrangian, clip):
+    from nblc_jax.config import Config
+
+    rng = np.random.default_rng(3)
+    params, mb = _minibatch(rng)
+    cfg = Config(value_coef=0.7, entropy_coef=0.05, normalize_advantage=True, clip_eps=0.2)
+    lam = jnp.asarray(0.5)
+    loss = functools.partial(
+        losses.ppo_loss, policy_net=_Linear(True), value_net=_Linear(False),
+        normalize_obs=lambda stats, obs: obs, clip_eps=clip, config=cfg, lagrangian=lagrangian,
+    )
+    total, metrics = loss(params, None, mb, lam)
+    np.testing.assert_allclose(jax.jit(loss)(params, None, mb, lam)[0], total, rtol=1e-6)
+    n = {k: np.asarray(v, np.float64) for k, v in mb.items()}
+    P = {k: np.asarray(v, np.float64) for k, v in params["policy"].items()}
+    logp = _np_logp(n["a_raw"], n["obs"] @ P["W"], P["log_std"])
+    ratio = np.exp(logp - n["logp"])
+    adv = (n["adv"] - n["adv"].mean()) / (n["adv"].std() + 1e-8)
+    if lagrangian:
+        adv = (adv - 0.5 * (n["adv_c"] - n["adv_c"].mean())) / 1.5
+    surrogate = ratio * adv if clip is None else np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv)
+    l_v = 0.5 * np.mean((n["obs"] @ np.asarray(params["value"]["w"]) - n["target"]) ** 2)
+    entropy = np.sum(P["log_std"] + 0.5 * np.log(2 * np.pi * np.e))
+    expect = -surrogate.mean() + 0.7 * l_v - 0.05 * entropy
+    if lagrangian:
+        expect += 0.7 * 0.5 * np.mean((n["obs"] @ np.asarray(params["cost_value"]["w"]) - n["target_c"]) ** 2)
+    np.testing.assert_allclose(total, expect, rtol=1e-5)
+    np.testing.assert_allclose(metrics["ppo/policy_loss"], -surrogate.mean(), rtol=1e-5)
+    np.testing.assert_allclose(metrics["ppo/clip_fraction"], np.mean(np.abs(ratio - 1) > 0.2))
+    assert ("ppo/cost_value_loss" in metrics) == lagrangian
+
+
+def test_joint_loss_adds_the_weighted_certificate_terms():
+    ppo = lambda p, stats, mb, lam: (jnp.asarray(1.0), {"ppo/x": jnp.asarray(1.0)})  # noqa: E731
+    barrier = lambda p, mb, batch: (p["b"] * batch, {"barrier/acc": jnp.asarray(0.5)})  # noqa: E731
+    lyapunov = lambda p, mb: (p["l"] ** 2, {})  # noqa: E731
+    params = {"b": jnp.asarray(2.0), "l": jnp.asarray(3.0)}
+    total, m = losses.joint_loss(params, None, {}, 4.0, 0.0, ppo=ppo, barrier_term=barrier,
+                                 lyapunov_term=lyapunov, lambda_b=0.5, lambda_l=0.1)
+    np.testing.assert_allclose(total, 1.0 + 0.5 * 8.0 + 0.1 * 9.0, rtol=1e-6)
+    assert set(m) == {"ppo/x", "barrier/acc", "barrier/loss", "lyapunov/loss"}
+    # each certificate's gradient is its own term's, weighted (Eq. 7 on disjoint parameters)
+    g = jax.grad(lambda p: losses.joint_loss(p, None, {}, 4.0, 0.0, ppo=ppo, barrier_term=barrier,
+                                             lyapunov_term=lyapunov, lambda_b=0.5, lambda_l=0.1)[0])(params)
+    np.testing.assert_allclose([g["b"], g["l"]], [0.5 * 4.0, 0.1 * 6.0], rtol=1e-6)
+    alone, m = losses.joint_loss(params, None, {}, 4.0, 0.0, ppo=ppo)
+    assert float(alone) == 1.0 and set(m) == {"ppo/x"}
