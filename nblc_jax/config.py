@@ -116,10 +116,6 @@ class Config:
     # experience labels: the policy's own (mean) action as one more probe (measured, not the
     # default: docs/dev-notes.md)
     feedback_probe: bool = False
-    # experience-labelled barrier: a proposal the barrier's condition would change still passes
-    # where the env's own step verifies it (after it, some probe held for label_horizon steps
-    # meets no cost): a model-predictive shield with the probes as backups (docs/method.md 4b)
-    verify_proposals: bool = False
     lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
 
     # ------------------------------------------------------------ validation

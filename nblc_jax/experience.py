@@ -218,7 +218,6 @@ class ExperienceCertificates(NamedTuple):
     update_buffers: Callable[..., ExperienceBuffers]
     sample_batch: Callable[[Array, ExperienceBuffers], dict[str, Array]]
     barrier_loss: Callable[..., tuple[Array, dict[str, Array]]]
-    escapes: Callable[[Any], Array]  # one env state -> 1.0 where a probe leaves it cost-free
 
 
 def resolve_source(choice: str, env) -> str:
@@ -356,13 +355,8 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         }
         return loss, metrics
 
-    def escapes(x):
-        """1.0 where some probe action held for label_horizon steps from x meets no cost."""
-        return jnp.max(probe_rollouts(env.step, observe, x, probes, config.label_horizon)[1])
-
     return ExperienceCertificates(
-        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss,
-        escapes,
+        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss
     )
 
 

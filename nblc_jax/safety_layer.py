@@ -112,13 +112,8 @@ def make_step_filter(config, env, xcerts):
     `config.arm_accuracy`. With `config.lost_passes`, where no candidate keeps the condition and
     h(x) <= 0 the proposal passes too: the barrier says the state is lost and offers no
     recovery, so the policy (which also learns from the cost) acts, not the candidate of
-    largest c on a barrier that is wrong there. With `config.verify_proposals` the proposal
-    also passes where the env's own step verifies it: x' = step(x, a_nom) has no cost and some
-    probe action held for label_horizon steps from x' meets none (`xcerts.escapes`), the label
-    that the barrier is trained to reproduce, read off the simulator instead.
+    largest c on a barrier that is wrong there.
     """
-    from nblc_jax.experience import state_cost  # experience builds on this module
-
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
 
@@ -135,12 +130,6 @@ def make_step_filter(config, env, xcerts):
             a = jnp.where(lost, a_nom, a)
             info = {**info, "intervened": jnp.where(lost, 0.0, info["intervened"]),
                     "correction": jnp.where(lost, 0.0, info["correction"])}
-        if config.verify_proposals:  # the simulator overrules the barrier where it can
-            x_next = env.step(x, a_nom)
-            verified = (state_cost(x_next) <= 0) & (xcerts.escapes(x_next) > 0)
-            a = jnp.where(verified, a_nom, a)
-            info = {**info, "intervened": jnp.where(verified, 0.0, info["intervened"]),
-                    "correction": jnp.where(verified, 0.0, info["correction"])}
         info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
         return jnp.where(armed, a, a_nom), info
 

@@ -844,13 +844,10 @@ def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[
     trainer = make_trainer(config, env, mesh)
 
     def train(key: Array):
-        # Evaluation i follows i chunks of iterations: the evaluation before training, then
-        # run_chunk num_evals times, written as one scan so that the program holds one copy of
-        # the evaluation (the env step and the filter compiled once, not twice).
-        def evaluation(ts, i):
-            ts = jax.lax.cond(i > 0, trainer.train_iters, lambda t: t, ts)
-            return trainer.close_chunk(ts, trainer.evaluate(ts, eval_key(ts)), i > 0)
-
-        return jax.lax.scan(evaluation, trainer.init(key), jnp.arange(config.num_evals + 1))
+        ts = trainer.init(key)
+        first = trainer.metrics(ts)
+        ts, rest = jax.lax.scan(lambda t, _: trainer.run_chunk(t), ts, None, length=config.num_evals)
+        metrics = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+        return ts, metrics
 
     return train

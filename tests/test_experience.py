@@ -13,7 +13,7 @@ from conftest import tiny_config
 import envs
 from nblc_jax.certificates import BarrierNet
 from nblc_jax.experience import (
-    FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts, state_cost,
+    FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts,
     transition_replay_add, transition_replay_init,
 )
 from nblc_jax.filter import step_project
@@ -242,14 +242,3 @@ def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lag
         else:  # the candidate of largest c
             assert np.all(np.asarray(info["feasible"]) == 0)
             assert moved.all() and np.all(np.asarray(info["intervened"]) == 1)
-    # `verify_proposals`: the simulator overrules that barrier exactly where, after the
-    # proposal, some probe held for label_horizon steps meets no cost.
-    verify = strict.replace(verify_proposals=True)
-    a, info = jax.jit(jax.vmap(make_step_filter(verify, env, xc), in_axes=(None, None, 0, 0)))(
-        params, bufs.replace(accuracy=jnp.ones(())), x, a_nom)
-    x_next = jax.vmap(env.step)(x, a_nom)
-    verified = np.asarray((jax.vmap(state_cost)(x_next) <= 0) & (jax.vmap(xc.escapes)(x_next) > 0))
-    assert verified.any()
-    moved = np.any(np.asarray(a) != np.asarray(a_nom), axis=-1)
-    np.testing.assert_array_equal(moved, ~verified)
-    np.testing.assert_array_equal(np.asarray(info["intervened"]) == 1, ~verified)
