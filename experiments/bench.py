@@ -308,6 +308,22 @@ def bench_brax(args) -> dict:
             "env_steps": cfg.env_steps_per_seed, "runs": rows}
 
 
+def _contender(label: str) -> dict:
+    """Config values of an `--algos` entry: "nblc", or "nblc@key=value@key=value" (values JSON
+    where they parse, else strings) to time one algorithm under other settings beside itself."""
+    algo, *sets = label.split("@")
+    values = {"algo": algo}
+    for item in sets:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"error: --algos entry {label!r}: expected key=value after '@', got {item!r}")
+        try:
+            values[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            values[key] = raw
+    return values
+
+
 def bench_algos(args) -> dict:
     """Each sample is one whole training schedule: all `num_iterations` iterations (no
     evaluations) from the same initial state, so that every phase of training is weighed as in
@@ -322,7 +338,7 @@ def bench_algos(args) -> dict:
     algos = args.algos.split(",")
     compiled = {}
     for algo in algos:  # compile everything first; then time samples in alternation
-        cfg = Config.from_dict({**base, "algo": algo})
+        cfg = Config.from_dict({**base, **_contender(algo)})
         tr = make_trainer(cfg, env)
         iters = args.iters or cfg.num_iterations
         keys = jax.random.split(jax.random.PRNGKey(0), args.seeds)
@@ -377,7 +393,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
     p.add_argument("suite", choices=["brax", "algos", "scale", "seeds", "devices"])
     p.add_argument("--env", default=None)
-    p.add_argument("--algos", default="ppo,nblc")
+    p.add_argument("--algos", default="ppo,nblc", help="comma-separated; an entry may carry settings: nblc@cert_extra_steps=0")
     p.add_argument("--cost-only", action="store_true", help="algos: the env behind envs.cost_only")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--total-steps", type=int, default=300_000)

@@ -164,3 +164,13 @@ def test_certcheck_rejects_an_algorithm_without_a_barrier():
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
         "error: --algo=ppo learns no barrier; use nblc or one of its ablations with a barrier"
     ]
+
+
+def test_a_bench_contender_carries_its_settings():
+    from experiments.bench import _contender
+
+    assert _contender("nblc") == {"algo": "nblc"}
+    assert _contender("nblc@cert_extra_steps=0@cert_source=experience") == {
+        "algo": "nblc", "cert_extra_steps": 0, "cert_source": "experience"}
+    with pytest.raises(SystemExit, match="expected key=value"):
+        _contender("nblc@oops")
