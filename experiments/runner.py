@@ -96,8 +96,8 @@ class Run:
 
         All are lowered from the abstract training state, so none of them waits for another. The
         evaluation is its own program, not inlined in the chunk: the env step and the filter it
-        holds are compiled once for all evaluations. On several devices every program's state is pinned to one
-        placement (`sharding.seed_shardings`), so a chunk's output is its next input.
+        holds are compiled once for all evaluations. On several devices every program's state is
+        pinned to one placement (`sharding.seed_shardings`), so a chunk's output is its next input.
         """
         from concurrent.futures import ThreadPoolExecutor
 

@@ -829,7 +829,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return ts.replace(params=ts.best.params, obs_stats=ts.best.obs_stats, cert_buffers=bufs)
 
     def chunk_metrics(ts):
-        return {"eval": evaluate(ts, eval_key(ts)), "totals": ts.totals, "loss": ts.loss_metrics}
+        """The metrics of an evaluation at ts that is no keep_best candidate (before training)."""
+        return close_chunk(ts, evaluate(ts, eval_key(ts)), False)[1]
 
     return Trainer(config=config, init=init, iteration=iteration, evaluate=evaluate,
                    run_chunk=run_chunk, metrics=chunk_metrics, collect=collect, act=act,
