@@ -245,7 +245,7 @@ def make_from_spec(name: str, kwargs: dict[str, Any]) -> Env:
 has_cost = reports_cost  # kept under its old name
 
 
-def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> None:
+def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motion: str = "auto") -> None:
     """Raises EnvError when the algorithm (its `AlgoSpec`) needs a protocol piece the env lacks.
 
     The learned barrier needs only the cost where it learns from experience (`cert_source`
@@ -253,7 +253,8 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> No
     (`nblc_jax.protocol.MODEL_PIECES`).
 
     Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
-    discrete step `integrate` with its `dt`. A missing `goal_state` is not an error: the
+    discrete step `integrate` with its `dt`; `motion` (the config field) "continuous" asks for
+    the first, "discrete" for the second. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.trainer.effective_spec`) and the run says so.
     """
     if spec.needs_cost and not reports_cost(env):
@@ -277,11 +278,15 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto") -> No
     if lyapunov:
         needs += ["cert_state", "state_size", "dt"]
     missing = pieces.missing(needs)
-    if (spec.barrier == "oracle" or source == "model" or lyapunov) and pieces.dynamics is None:
-        if pieces.integrate is None:
-            missing = sorted(missing + ["dynamics or integrate"])
-        elif "dt" not in needs and pieces.dt is None:
-            missing = sorted(missing + ["dt"])
+    if spec.barrier == "oracle" or source == "model" or lyapunov:
+        if motion == "continuous":
+            missing = sorted(set(missing) | set(pieces.missing(["dynamics"])))
+        elif motion == "discrete" or pieces.dynamics is None:
+            wanted = "integrate" if motion == "discrete" else "dynamics or integrate"
+            if pieces.integrate is None:
+                missing = sorted(missing + [wanted])
+            elif "dt" not in needs and pieces.dt is None:
+                missing = sorted(missing + ["dt"])
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

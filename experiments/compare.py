@@ -207,7 +207,7 @@ def main(argv=None) -> int:
             base["num_envs"] = args.num_envs
         configs = {a: Config.from_dict({**base, "algo": a}) for a in algos}
         for a, c in configs.items():
-            envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source)
+            envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source, c.motion)
     except SystemExit as e:  # argparse's own usage errors
         return int(e.code or 0)
     except (UsageError, ConfigError, envs.EnvError) as e:

@@ -245,7 +245,7 @@ def make_certificates(env, config) -> Certificates:
     domain_low, domain_high = env.cert_domain
     b_features = standardised(pieces.barrier_features or features, domain_low, domain_high)
     probes = _probe_actions(m)
-    motion = motion_model(env)
+    motion = motion_model(env, kind=config.motion)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
     # label_horizon is a floor; the backup's own closest-approach time extends it (section 4 of
     # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.

@@ -24,6 +24,7 @@ class ConfigError(ValueError):
 ACTIVATIONS = ("tanh", "relu", "swish", "elu")
 FILTER_MODES = ("project", "reject")
 CERT_SOURCES = ("auto", "model", "experience")
+MOTIONS = ("auto", "continuous", "discrete")
 SWITCHES = ("auto", "on", "off")
 
 
@@ -88,6 +89,9 @@ class Config:
     lyap_warmup: float = 0.3  # fraction of training before a soft Lyapunov term enters the filter
     correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
     filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
+    # how the barrier and Lyapunov conditions see the motion: auto | continuous (the env's
+    # dynamics at the step's start) | discrete (through the env's own step, integrate)
+    motion: str = "auto"
     # ---- certificates
     cert_source: str = "auto"  # auto | model (labels from the env's model) | experience (cost only)
     cert_hidden: tuple[int, ...] = (32, 32)
@@ -100,6 +104,9 @@ class Config:
     # barrier (pretrained), every epoch for one learned from experience (no pretraining)
     cert_epochs: int = 0
     cert_pretrain_steps: int = 1000  # gradient steps on domain samples before the first env step
+    # model-labelled barrier: steps of uniformly random actions from the reset states whose
+    # visited states join the buffers before the pretraining (0: uniform domain states only)
+    cert_warm_start: int = 0
     # experience-labelled barrier: gradient steps of L_CBF alone per iteration, on top of the
     # joint steps (it has no pretraining; its replay grows every iteration)
     cert_extra_steps: int = 256
@@ -151,6 +158,7 @@ class Config:
         _choice("activation", self.activation, ACTIVATIONS)
         _choice("filter_mode", self.filter_mode, FILTER_MODES)
         _choice("cert_source", self.cert_source, CERT_SOURCES)
+        _choice("motion", self.motion, MOTIONS)
         _choice("lagrangian", self.lagrangian, SWITCHES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
@@ -169,7 +177,7 @@ class Config:
             "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
             "lyap_slack_penalty", "correction_penalty", "lambda_b", "lambda_l", "cbf_margin",
             "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
-            "cert_epochs", "cert_extra_steps",
+            "cert_epochs", "cert_extra_steps", "cert_warm_start",
             "barrier_buffer", "barrier_safe_margin",
         ):
             if getattr(self, name) < 0:

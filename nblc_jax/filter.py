@@ -163,15 +163,16 @@ def cbf_project(
         a = jnp.where(ok, a_nom, a_backup)
         feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
     elif mode == "project":
-        a = a_nom
-        feasible = jnp.array(True)
-        for _ in range(iters):
+        def round_at(a):
             b0, gb = linearize_condition(barrier_condition, a)
             if lyap_condition is None:
                 a, _, feasible = project_halfspace_box(a_given, gb, -b0, a_low, a_high)
             else:
                 r, q = _unit_halfspace(*linearize_condition(lyap_condition, a))
                 a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high, gb, -b0)
+            return a, feasible, gb
+
+        a, feasible, gb = _rounds(round_at, a_nom, iters)
         a = jnp.where(feasible, a, fallback(gb))
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
@@ -214,13 +215,16 @@ def clf_project(
     """
     a_given, a_nom = a_nom, jnp.clip(a_nom, a_low, a_high)
     cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step, dt)
-    a, feasible = a_nom, jnp.array(True)
-    for _ in range(iters):
+
+    def round_at(a):
         r, q = _unit_halfspace(*linearize_condition(cond, a))
         if slack_penalty is None:
             a, _, feasible = project_halfspace_box(a_given, -q, r, a_low, a_high)
         else:
             a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high)
+        return a, feasible, q
+
+    a, feasible, _ = _rounds(round_at, a_nom, iters)
     info = _info(a, a_nom, feasible, jnp.zeros(()))
     info["barrier_value"] = jnp.zeros(())
     info["lyapunov_slack"] = jnp.maximum(0.0, cond(a))
@@ -299,6 +303,18 @@ def step_project(
     info["barrier_value"] = h_x
     info["lyapunov_slack"] = jnp.zeros(())
     return a, info
+
+
+def _rounds(round_at, a0: Array, iters: int):
+    """`iters` linearise-and-project rounds a -> round_at(a) = (a', feasible, gradient), from a0.
+
+    Past the first, the rounds run in a loop rather than unrolled: each unrolled copy of the
+    projection (and of the env's step it linearises through) is compiled again.
+    """
+    out = round_at(a0)
+    if iters > 1:
+        out = jax.lax.fori_loop(1, iters, lambda _, carry: round_at(carry[0]), out)
+    return out
 
 
 def box_probes(a_low: Array, a_high: Array) -> Array:

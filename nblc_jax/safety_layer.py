@@ -18,6 +18,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from nblc_jax.config import MOTIONS
 from nblc_jax.filter import cbf_project, clf_project, condition_in_action, step_project, unfiltered_info
 from nblc_jax.protocol import EnvProtocol
 
@@ -42,11 +43,25 @@ def oracle_barrier(env, alpha1: float) -> Callable[[jax.Array], jax.Array]:
 DISCRETE_ITERS = 3  # linearise-and-project rounds for the (nonlinear) discrete-time condition
 
 
-def motion_model(env, iters: int = 1) -> dict:
-    """How the conditions see the env's motion: its continuous-time `dynamics` when it has them,
-    else the discrete-time condition through its differentiable `integrate` step."""
-    if EnvProtocol.of(env).dynamics is not None:
+def motion_model(env, iters: int = 1, kind: str = "auto") -> dict:
+    """How the conditions see the env's motion (config `motion`):
+
+    "continuous": grad h(s) . f(s, a) + alpha h(s) >= 0 with the env's `dynamics` f, evaluated
+    at the step's start; "discrete": h(s') - h(s) >= -alpha dt h(s) with s' = `integrate`(s, a),
+    the env's own step, which is what keeps {h >= 0} invariant from step to step however fast
+    the state moves within one; "auto": continuous where the env has `dynamics`, else discrete.
+    """
+    pieces = EnvProtocol.of(env)
+    if kind not in MOTIONS:
+        raise ValueError(f"unknown motion {kind!r}; choose one of: {', '.join(MOTIONS)}")
+    if kind == "auto":
+        kind = "continuous" if pieces.dynamics is not None else "discrete"
+    if kind == "continuous":
+        if pieces.dynamics is None:
+            raise ValueError("motion='continuous' needs the env's dynamics(s, a)")
         return {"dynamics": env.dynamics, "step": None, "dt": None, "iters": iters}
+    if pieces.integrate is None or pieces.dt is None:
+        raise ValueError("motion='discrete' needs the env's integrate(s, a) and dt")
     return {"dynamics": None, "step": env.integrate, "dt": env.dt, "iters": max(iters, DISCRETE_ITERS)}
 
 
@@ -58,7 +73,7 @@ def make_action_filter(config, env, certs, spec=None):
     low, high = -jnp.ones(m), jnp.ones(m)
     pieces = EnvProtocol.of(env)
     goal_mask = pieces.goal_mask
-    motion = motion_model(env, config.filter_iters)
+    motion = motion_model(env, config.filter_iters, config.motion)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):

@@ -474,6 +474,22 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
         return jax.lax.scan(barrier_step, (params, opt_state), keys)[0]
 
     # ------------------------------------------------------------------ init
+    def warm_start(bufs, env_state, key):
+        """The model barrier's buffers with the states of `cert_warm_start` steps of uniformly
+        random actions from the reset states (E envs, labelled by the model as they enter), so
+        that the pretraining sees the region training starts in, not only the uniform domain."""
+        def random_step(state, k):
+            a = jax.random.uniform(k, (E, m), minval=-1.0, maxval=1.0)
+            nxt = jax.vmap(env.step)(state, a)
+            return nxt, observe(nxt)
+
+        k_run, k_add = jax.random.split(key)
+        _, visited = jax.lax.scan(random_step, env_state, jax.random.split(k_run, config.cert_warm_start))
+        visited = visited.reshape((-1, visited.shape[-1]))
+        n_new = min(visited.shape[0], config.replay_size)
+        pick = jax.random.choice(k_add, visited.shape[0], (n_new,), replace=False)
+        return certs.update_buffers(bufs, k_add, visited[pick])
+
     def pretrain_certificates(params, key, bufs):
         """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states.
 
@@ -488,7 +504,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
 
         def pretrain_step(carry, k):
             p, opt = carry
-            grads = jax.grad(lambda p: certs.barrier_loss(p, *certs.sample_batch(k, bufs, False))[0])(p)
+            batch = certs.sample_batch(k, bufs, config.cert_warm_start > 0)
+            grads = jax.grad(lambda p: certs.barrier_loss(p, *batch)[0])(p)
             updates, opt = tx.update(grads, opt, p)
             return (optax.apply_updates(p, updates), opt), None
 
@@ -544,6 +561,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             if spec.learns_barrier:
                 params["barrier"] = cert_params["barrier"]
                 bufs = certs.init_buffers(k_buf)
+                if config.cert_warm_start > 0:
+                    bufs = warm_start(bufs, env_state, jax.random.fold_in(k_buf, 1))
                 params, redraws = pretrain_alive(params, k_pre, bufs)
             if spec.learns_lyapunov:
                 params["lyapunov"] = cert_params["lyapunov"]

@@ -4,6 +4,11 @@ import os
 import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite's programs are tiny and run once: XLA's CPU backend spends most of their time in LLVM's
+# optimisation passes, which these flags turn down (about a third of the compile time; results
+# change by float rounding only, and every comparison in the suite is made under the same flags).
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 # The CLI's compilation cache goes to a directory of this test session, not the user's cache.
 # The suite's own timings therefore include no entries from an earlier session. The process that
 # makes it (under xdist, the controller, whose workers inherit the variable) removes it at the end.

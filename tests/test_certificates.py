@@ -116,6 +116,12 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     h = c.barrier(params["barrier"])
     box = dict(a_low=-jnp.ones(2), a_high=jnp.ones(2))
     lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
+    if algo == "nblc":
+        common = dict(alpha=config.cbf_alpha, backup=env.backup_action, **box)
+        ref_off = jax.jit(lambda s, a: cbf_project(h, env.dynamics, s, a, **common))
+        ref_on = jax.jit(lambda s, a: cbf_project(h, env.dynamics, s, a, V=V, **common, **lyap))
+    else:
+        ref_on = jax.jit(lambda s, a: clf_project(V, env.dynamics, s, a, **box, **lyap))
     rng = np.random.default_rng(0)
     moved = 0
     for _ in range(20):
@@ -124,13 +130,12 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
         a_off, _ = filt(params, s, a, goal, jnp.float32(0.0))
         a_on, _ = filt(params, s, a, goal, jnp.float32(1.0))
         if algo == "nblc":
-            common = dict(alpha=config.cbf_alpha, backup=env.backup_action, **box)
-            want_off, _ = cbf_project(h, env.dynamics, s, a, **common)
-            want_on, _ = cbf_project(h, env.dynamics, s, a, V=V, **common, **lyap)
+            want_off, want_on = ref_off(s, a)[0], ref_on(s, a)[0]
         else:
             want_off = a  # no barrier and no Lyapunov term yet: the proposal passes
-            want_on, _ = clf_project(V, env.dynamics, s, a, **box, **lyap)
-        # jit and eager differ in float32 rounding by ~1e-6; the Lyapunov term moves by > 1e-4.
+            want_on = ref_on(s, a)[0]
+        # Both jitted (eager differs by float32 rounding, up to 1e-4 where a box face is nearly
+        # active); the Lyapunov term moves the action by > 1e-4.
         np.testing.assert_allclose(np.asarray(a_off), np.asarray(want_off), atol=1e-5)
         np.testing.assert_allclose(np.asarray(a_on), np.asarray(want_on), atol=1e-5)
         moved += float(jnp.sum(jnp.abs(a_on - a_off))) > 1e-4
@@ -153,20 +158,29 @@ def test_pretrained_barrier_certifies_the_clear_states():
     assert row["false_safe"] < 0.05
 
 
-def test_a_dead_barrier_is_drawn_again():
+def test_a_dead_barrier_is_drawn_again_after_the_warm_start():
     """The trainer's init measures what the pretrained barrier certifies of its domain buffer's
     safe states and draws a dead one (< DEAD_BELOW) again, seeds vmapped each on its own. Without
     pretraining about half of the random barriers are dead; after init every seed is alive or
-    has used all its redraws, and the count is in the totals."""
+    has used all its redraws, and the count is in the totals. Before that, the warm start
+    (cert_warm_start = W) put the states of W steps of random actions from the E reset states
+    into the visited buffer, each labelled by the model as it entered."""
     from conftest import tiny_config
     from nblc_jax.certificates import DEAD_BELOW
     from nblc_jax.trainer import MAX_REDRAWS, SEED_AXES, make_trainer
 
     env = Unicycle()
-    config = tiny_config(algo="nblc", cert_pretrain_steps=0)
+    config = tiny_config(algo="nblc", cert_pretrain_steps=0, cert_warm_start=4)
     trainer = make_trainer(config, env)
     ts = jax.jit(jax.vmap(trainer.init, out_axes=SEED_AXES))(jax.random.split(jax.random.PRNGKey(0), 8))
     certs = make_certificates(env, config)
+    n = 4 * config.num_envs
+    visited = ts.cert_buffers.visited
+    assert np.all(np.asarray(visited.size) == n)
+    states = visited.states[:, :n].reshape(-1, env.state_size)
+    np.testing.assert_allclose(visited.clearance[:, :n].reshape(-1), certs.clearance(states), rtol=1e-5, atol=1e-5)
+    # near the starts: the unicycle resets around (-2.5, -2.5) and moves at most 4 * 0.05 * 2 m
+    assert float(jnp.max(jnp.abs(states[:, :2] - jnp.array([-2.5, -2.5])))) < 1.5
     certified = np.asarray(jax.vmap(certs.certified)(ts.params["barrier"], ts.cert_buffers.domain))
     redraws = np.asarray(ts.totals.barrier_redraws)
     first = jax.vmap(lambda k: certs.init(jax.random.split(k, 8)[3])["barrier"])(
@@ -229,3 +243,4 @@ def test_standardised_features_have_unit_scale_over_the_domain_whatever_the_unit
     rows = standardised(lambda s: jnp.stack([s, -s]), low, high)
     r = np.asarray(rows(jnp.array([300.0, 1.5])))
     np.testing.assert_allclose(r[0], -r[1] + 2 * np.asarray(rows(jnp.zeros(2)))[0], rtol=1e-5)
+

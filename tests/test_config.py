@@ -21,6 +21,7 @@ from nblc_jax.config import Config, ConfigError
         ({"policy_hidden": [64, 0]}, "non-empty tuple of positive ints"),
         ({"clip_eps": float("nan")}, "clip_eps=nan: expected float"),
         ({"filter_mode": "magic"}, "unknown filter_mode"),
+        ({"motion": "implicit"}, "unknown motion"),
         ({"lagrangian": "yes"}, "unknown lagrangian 'yes'; choose one of: auto, on, off"),
         ({"cert_extra_steps": -1}, "cert_extra_steps=-1: must be >= 0"),
         ({"num_envs": 10, "unroll_length": 3, "num_minibatches": 4}, "not divisible"),

@@ -39,3 +39,23 @@ def test_a_piece_set_to_none_counts_as_missing_and_the_check_names_what_is_missi
     with pytest.raises(envs.EnvError, match="lacks dt, which"):
         envs.check_compatible(_Bare(**model, integrate=inner.integrate), ALGOS["nblc"], "bare", "model")
     envs.check_compatible(_Bare(), ALGOS["nblc"], "bare")  # learns from the cost: nothing missing
+
+
+def test_the_motion_setting_picks_the_condition_and_the_check_asks_for_its_piece():
+    """config `motion`: auto (continuous where the env has dynamics), continuous or discrete."""
+    from nblc_jax.safety_layer import motion_model
+
+    inner = envs.make("unicycle")
+    assert motion_model(inner)["dynamics"] is not None
+    discrete = motion_model(inner, kind="discrete")
+    assert discrete["dynamics"] is None and discrete["step"] == inner.integrate and discrete["dt"] == inner.dt
+    model = {p: getattr(inner, p) for p in MODEL_PIECES}
+    stepped = _Bare(**model, integrate=inner.integrate)  # no dynamics
+    assert motion_model(stepped)["dynamics"] is None
+    with pytest.raises(ValueError, match="needs the env's dynamics"):
+        motion_model(stepped, kind="continuous")
+    with pytest.raises(envs.EnvError, match="lacks dynamics, which"):
+        envs.check_compatible(stepped, ALGOS["nblc"], "bare", "model", "continuous")
+    envs.check_compatible(stepped, ALGOS["nblc"], "bare", "model", "discrete")
+    with pytest.raises(envs.EnvError, match="lacks integrate, which"):
+        envs.check_compatible(_Bare(**model, dynamics=inner.dynamics), ALGOS["nblc"], "bare", "model", "discrete")
