@@ -78,7 +78,7 @@ def make_action_filter(config, env, certs, spec=None):
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
-        if spec.lyapunov != "soft":
+        if spec.lyapunov != "soft" or config.lyap_warmup == 0:  # no warm-up: nothing to switch
             return filtered(params, s, a_nom, s_goal, spec.lyapunov is not None)
         # While its penalty is 0 the soft term cannot move the action, so V is not evaluated at
         # all. lyap_on is shared by the vmapped envs, so this is a real branch; vmapped over

@@ -46,7 +46,10 @@ def test_jit_and_vmap_over_1024_envs(name):
 @pytest.mark.parametrize("name", [t for t in TASKS if t != "unicycle"])
 def test_short_nblc_run_from_the_cli(name, tmp_path, capsys):
     out = tmp_path / name
-    rc = main([f"--env={name}", "--algo=nblc", "--seeds=1", f"--out={out}", "--quiet", *TINY_CLI])
+    # No Lyapunov warm-up: the filter then holds one copy of its projection, not two behind a
+    # switch (tests/test_certificates.py tests the switch), which saves about a tenth here.
+    rc = main([f"--env={name}", "--algo=nblc", "--seeds=1", f"--out={out}", "--quiet", *TINY_CLI,
+               "--set", "lyap_warmup=0"])
     assert rc == 0, capsys.readouterr().err
     s = json.loads((out / "summary.json").read_text())
     assert s["env"] == name and s["algo"] == "nblc" and s["total_env_steps"] >= 6144
