@@ -483,15 +483,16 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             nxt = jax.vmap(env.step)(state, a)
             return nxt, observe(nxt)
 
-        k_run, k_add = jax.random.split(key)
+        k_run, k_pick, k_add = jax.random.split(key, 3)
         _, visited = jax.lax.scan(random_step, env_state, jax.random.split(k_run, config.cert_warm_start))
         visited = visited.reshape((-1, visited.shape[-1]))
         n_new = min(visited.shape[0], config.replay_size)
-        pick = jax.random.choice(k_add, visited.shape[0], (n_new,), replace=False)
+        pick = jax.random.choice(k_pick, visited.shape[0], (n_new,), replace=False)
         return certs.update_buffers(bufs, k_add, visited[pick])
 
     def pretrain_certificates(params, key, bufs):
-        """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states.
+        """`cert_pretrain_steps` Adam steps of L_CBF on the labelled uniform domain states (and,
+        after a `warm_start`, half of each batch from its states).
 
         This is the barrier's warm-up: it takes no env steps, and the filter trusts h from the
         first step of training on. V needs transitions and starts untrained. No state has been
