@@ -279,14 +279,7 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
         needs += ["cert_state", "state_size", "dt"]
     missing = pieces.missing(needs)
     if spec.barrier == "oracle" or source == "model" or lyapunov:
-        if motion == "continuous":
-            missing = sorted(set(missing) | set(pieces.missing(["dynamics"])))
-        elif motion == "discrete" or pieces.dynamics is None:
-            wanted = "integrate" if motion == "discrete" else "dynamics or integrate"
-            if pieces.integrate is None:
-                missing = sorted(missing + [wanted])
-            elif "dt" not in needs and pieces.dt is None:
-                missing = sorted(missing + ["dt"])
+        missing = sorted(set(missing) | set(pieces.missing_motion(motion)))
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

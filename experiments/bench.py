@@ -309,19 +309,15 @@ def bench_brax(args) -> dict:
 
 
 def _contender(label: str) -> dict:
-    """Config values of an `--algos` entry: "nblc", or "nblc@key=value@key=value" (values JSON
-    where they parse, else strings) to time one algorithm under other settings beside itself."""
+    """Config values of an `--algos` entry: "nblc", or "nblc@key=value@key=value" (values as
+    `--set` reads them) to time one algorithm under other settings beside itself."""
+    from experiments.run import UsageError, parse_set
+
     algo, *sets = label.split("@")
-    values = {"algo": algo}
-    for item in sets:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"error: --algos entry {label!r}: expected key=value after '@', got {item!r}")
-        try:
-            values[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            values[key] = raw
-    return values
+    try:
+        return {"algo": algo, **parse_set(sets, f"--algos entry {label!r}")}
+    except UsageError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def bench_algos(args) -> dict:

@@ -78,11 +78,12 @@ def set_up_cache(args) -> None:
     use_compilation_cache(path)
 
 
-def parse_set(items: Sequence[str]) -> dict[str, Any]:
+def parse_set(items: Sequence[str], what: str = "--set") -> dict[str, Any]:
+    """{key: value} of KEY=VALUE items, each value JSON where it parses, else the string."""
     out = {}
     for item in items:
         if "=" not in item:
-            raise UsageError(f"--set expects KEY=VALUE, got {item!r}")
+            raise UsageError(f"{what} expects KEY=VALUE, got {item!r}")
         key, raw = item.split("=", 1)
         try:
             out[key.strip()] = json.loads(raw)

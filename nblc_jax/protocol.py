@@ -47,6 +47,17 @@ class EnvProtocol:
     def has_motion(self) -> bool:
         return self.dynamics is not None or self.integrate is not None
 
+    def missing_motion(self, kind: str = "auto") -> list[str]:
+        """What the conditions' motion `kind` (config `motion`) needs that this env lacks:
+        continuous needs `dynamics`; discrete (auto's choice without dynamics) `integrate` and `dt`."""
+        if kind == "continuous":
+            return self.missing(["dynamics"])
+        if kind == "discrete" or self.dynamics is None:
+            if self.integrate is None:
+                return ["integrate" if kind == "discrete" else "dynamics or integrate"]
+            return self.missing(["dt"])
+        return []
+
     @property
     def has_model(self) -> bool:
         """Whether the model-labelled barrier has what it needs."""

@@ -54,14 +54,11 @@ def motion_model(env, iters: int = 1, kind: str = "auto") -> dict:
     pieces = EnvProtocol.of(env)
     if kind not in MOTIONS:
         raise ValueError(f"unknown motion {kind!r}; choose one of: {', '.join(MOTIONS)}")
-    if kind == "auto":
-        kind = "continuous" if pieces.dynamics is not None else "discrete"
-    if kind == "continuous":
-        if pieces.dynamics is None:
-            raise ValueError("motion='continuous' needs the env's dynamics(s, a)")
+    lacking = pieces.missing_motion(kind)
+    if lacking:
+        raise ValueError(f"motion={kind!r} needs the env's {', '.join(lacking)}")
+    if kind == "continuous" or (kind == "auto" and pieces.dynamics is not None):
         return {"dynamics": env.dynamics, "step": None, "dt": None, "iters": iters}
-    if pieces.integrate is None or pieces.dt is None:
-        raise ValueError("motion='discrete' needs the env's integrate(s, a) and dt")
     return {"dynamics": None, "step": env.integrate, "dt": env.dt, "iters": max(iters, DISCRETE_ITERS)}
 
 

@@ -172,5 +172,5 @@ def test_a_bench_contender_carries_its_settings():
     assert _contender("nblc") == {"algo": "nblc"}
     assert _contender("nblc@cert_extra_steps=0@cert_source=experience") == {
         "algo": "nblc", "cert_extra_steps": 0, "cert_source": "experience"}
-    with pytest.raises(SystemExit, match="expected key=value"):
+    with pytest.raises(SystemExit, match="expects KEY=VALUE"):
         _contender("nblc@oops")
