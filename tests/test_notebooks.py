@@ -15,6 +15,10 @@ import warnings
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# One unit on one xdist worker (with --dist loadgroup), in order: 02 and 03 then reuse 01's run.
+with warnings.catch_warnings():  # the mark is xdist's: unregistered under -p no:xdist
+    warnings.simplefilter("ignore", pytest.PytestUnknownMarkWarning)
+    pytestmark = pytest.mark.xdist_group("notebooks")
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
