@@ -5,9 +5,13 @@ import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite's programs are tiny and run once: XLA's CPU backend spends most of their time in LLVM's
-# optimisation passes, which these flags turn down (about a third of the compile time; results
-# change by float rounding only, and every comparison in the suite is made under the same flags).
-FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# optimisation passes, which the first two flags turn down (about a third of the compile time),
+# and in its MLIR fusion emitters, which the third replaces by the classic elemental emitters
+# (30-50% less compile CPU again: the unicycle nblc iteration 14.7 -> 7.1 s, the cart-pole
+# init 18 -> 11 s). Results change by float rounding only, and every comparison in the suite is
+# made under the same flags (tests/test_sharding.py passes them on to its subprocess).
+FAST_COMPILE = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+                "--xla_cpu_use_fusion_emitters=false")
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 # The CLI's compilation cache goes to a directory of this test session, not the user's cache.
 # The suite's own timings therefore include no entries from an earlier session. The process that
@@ -22,6 +26,71 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import pytest  # noqa: E402
 
 from nblc_jax.config import Config  # noqa: E402
+
+
+# ---- scheduling over the two xdist workers (pyproject: --dist loadgroup)
+# Tests are dealt out one at a time, the slowest first (longest-processing-time first), so that
+# the two workers finish together; the order is a scheduling hint only. Tests that share compiled
+# programs through module-level jits, caches or module-scoped fixtures go to one worker as one
+# unit (an xdist_group), so that those programs compile once. Measured on a 2-core CPU (sum of
+# call and setup, seconds, under load): the order of RUN_FIRST.
+SHARED_COMPILES = {
+    "tests/test_filter.py": None, "tests/test_filter_adversarial.py": None,  # lru_cache'd jits
+    "tests/test_cartpole.py": None, "tests/test_point_mass.py": None,  # module-level jits
+    "tests/test_cli.py": "finished_run",  # only the tests of its module-scoped run
+}
+RUN_FIRST = [
+    "tests/test_import_path.py::test_safe_algorithms_train_a_constrained_env_from_an_import_path[SafePlaygroundSlider]",
+    "tests/test_sharding.py::test_one_and_four_devices_agree",
+    "tests/test_tasks.py::test_short_nblc_run_from_the_cli[cartpole]",
+    "tests/test_cli.py::test_a_run_writes_its_files",  # its group: the module-scoped run, resume
+    "tests/test_trainer.py::test_vmapped_seeds_equal_separate_runs_with_the_filter",
+    "tests/test_tasks.py::test_short_nblc_run_from_the_cli[point_mass]",
+    "tests/test_filter.py::",
+    "tests/test_cost_only_envs.py::test_a_brax_env_given_a_cost_gets_the_step_condition_through_its_mjx_pipeline",
+    "tests/test_cost_only_envs.py::test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it",
+    "tests/test_cartpole.py::",
+    "tests/test_experience.py::test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else",
+    "tests/test_tasks.py::test_short_nblc_run_from_the_cli[quadrotor]",
+    "tests/test_point_mass.py::",
+    "tests/test_trainer.py::test_vmapped_seeds_equal_separate_runs",
+    "tests/test_import_path.py::test_ppo_trains_an_env_from_an_import_path[make_playground_slider]",
+    "tests/test_import_path.py::test_safe_algorithms_train_a_constrained_env_from_an_import_path[SafeSlider]",
+    "tests/test_certificates.py::test_a_dead_barrier_is_drawn_again_after_the_warm_start",
+    "tests/test_trainer.py::test_ppo_learns_the_unicycle",
+    "tests/test_certificates.py::test_barrier_loss_hinges_by_hand",
+    "tests/test_trainer.py::test_seed_vmapped_chunk_keeps_the_warmup_branch",
+    "tests/test_unicycle.py::test_trains_under_brax_ppo",
+    "tests/test_certificates.py::test_pretrained_barrier_certifies_the_clear_states",
+]
+
+
+def _group(item):
+    path = item.nodeid.split("::")[0]
+    if path not in SHARED_COMPILES:
+        return None
+    fixture = SHARED_COMPILES[path]
+    if fixture is not None and fixture not in getattr(item, "fixturenames", ()):
+        return None
+    return f"{path}:{fixture or 'module'}"
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        # the prefix must end at a test's name (a parametrisation or the end), not inside another
+        hits = [i for i, p in enumerate(RUN_FIRST) if item.nodeid == p or item.nodeid.startswith(p)
+                and (p.endswith("::") or item.nodeid[len(p)] == "[")]
+        return min(hits, default=len(RUN_FIRST))
+
+    groups = {}
+    for item in items:
+        name = _group(item)
+        if name is not None:
+            item.add_marker(pytest.mark.xdist_group(name))
+            groups[name] = min(groups.get(name, len(RUN_FIRST)), rank(item))
+    # A group keeps its tests together (stable sort, one rank for all of them): a module-scoped
+    # fixture is then set up once.
+    items.sort(key=lambda item: groups.get(_group(item), rank(item)) if _group(item) else rank(item))
 
 
 def pytest_unconfigure(config):

@@ -108,20 +108,26 @@ def test_the_shield_returns_a_certified_action_whenever_a_candidate_is_certified
     low, high = -jnp.ones(2), jnp.ones(2)
     corners = jnp.array([[-1, -1], [-1, 1], [1, -1], [1, 1], [0, 0]], jnp.float32)
 
-    def case(key, seed_h):
-        h = _random_barrier(env.observation_size, seed_h)
-        k_reset, k_a, k_v = jax.random.split(key, 3)
+    net = BarrierNet((16, 16))  # _random_barrier's, its parameters an argument: one compile
+
+    def case(key, a_nom, params):
+        h = lambda state: net.apply(params, state.obs)  # noqa: E731
+        k_reset, _, k_v = jax.random.split(key, 3)
         x = env.reset(k_reset)
         x = x.replace(pipeline_state=x.pipeline_state.at[3].set(jax.random.uniform(k_v, (), minval=-2, maxval=2)))
-        a_nom = jax.random.uniform(k_a, (2,), minval=-1.5, maxval=1.5)
         a, info = step_project(h, env.step, x, a_nom, rate=0.0, a_low=low, a_high=high)
         cond = lambda a: h(env.step(x, a)) - h(x)  # noqa: E731  (rate 0: h may not fall)
         any_corner = jnp.any(jax.vmap(cond)(corners) >= 0)
         return a, info, cond(a), cond(jnp.clip(a_nom, low, high)), any_corner, jnp.clip(a_nom, low, high)
 
+    # The proposals are drawn apart and passed in, so that "unchanged" compares the very array
+    # step_project was given (drawn inside, XLA may round the draw differently in two fusions).
+    draw = jax.jit(jax.vmap(lambda k: jax.random.uniform(jax.random.split(k, 3)[1], (2,), minval=-1.5, maxval=1.5)))
+    run = jax.jit(jax.vmap(case, in_axes=(0, 0, None)))
     for seed_h in range(3):
         keys = jax.random.split(jax.random.PRNGKey(10 + seed_h), 64)
-        a, info, c_a, c_nom, any_corner, a_nom = jax.jit(jax.vmap(lambda k: case(k, seed_h)))(keys)
+        params = net.init(jax.random.PRNGKey(seed_h), jnp.zeros(env.observation_size))
+        a, info, c_a, c_nom, any_corner, a_nom = run(keys, draw(keys), params)
         feasible = np.asarray(info["feasible"]) > 0
         assert np.all((np.asarray(a) >= -1) & (np.asarray(a) <= 1))
         assert np.all(np.asarray(c_a)[feasible] >= 0)  # certified by the simulated step itself
