@@ -40,6 +40,7 @@ SHARED_COMPILES = {
     "tests/test_cli.py": "finished_run",  # only the tests of its module-scoped run
 }
 RUN_FIRST = [
+    "tests/test_notebooks.py::",  # one xdist_group of its own (the file's mark), trains five times
     "tests/test_import_path.py::test_safe_algorithms_train_a_constrained_env_from_an_import_path[SafePlaygroundSlider]",
     "tests/test_sharding.py::test_one_and_four_devices_agree",
     "tests/test_tasks.py::test_short_nblc_run_from_the_cli[cartpole]",
