@@ -30,7 +30,7 @@ from envs.cartpole import Cartpole
 from envs.point_mass import PointMass
 from envs.quadrotor import Quadrotor
 from envs.unicycle import Unicycle
-from nblc_jax.protocol import MODEL_PIECES, EnvProtocol, reports_cost
+from nblc_jax.protocol import MODEL_PIECES, EnvProtocol, observation_size, reports_cost
 
 
 class EnvError(ValueError):
@@ -141,14 +141,18 @@ def _make_from_import_path(path: str, kwargs: dict[str, Any]) -> Env:
             f"env {path!r}: {attr}(...) gave a {type(env).__name__}, not an env (it lacks "
             f"{', '.join(missing)})"
         )
-    for size in ("observation_size", "action_size"):
-        try:
-            operator.index(getattr(env, size))
-        except TypeError:
-            raise EnvError(
-                f"env {path!r}: {size} is {getattr(env, size)!r}; the trainer needs flat array "
-                "observations and actions (an int size)"
-            ) from None
+    # The observation's size from reset's traced output, not the env's `observation_size`: on a
+    # Brax MJX env that property runs a reset eagerly (about 40 s on a CPU).
+    if observation_size(env) is None:
+        raise EnvError(f"env {path!r}: its observation is not one flat array; the trainer needs flat "
+                       "array observations and actions (an int size)")
+    try:
+        operator.index(env.action_size)
+    except TypeError:
+        raise EnvError(
+            f"env {path!r}: action_size is {env.action_size!r}; the trainer needs flat array "
+            "observations and actions (an int size)"
+        ) from None
     return env
 
 
@@ -172,7 +176,7 @@ class CostOnly(Env):
 
     @property
     def observation_size(self) -> int:
-        return self._env.observation_size
+        return observation_size(self)  # traced: the inner env's own may run a reset eagerly
 
     @property
     def action_size(self) -> int:
@@ -202,6 +206,10 @@ class WithCost(Wrapper):
     def reset(self, rng: jax.Array):
         state = self.env.reset(rng)
         return state.replace(info={**state.info, "cost": jnp.zeros(())})
+
+    @property
+    def observation_size(self) -> int:
+        return observation_size(self)  # traced: Brax's own runs a reset eagerly
 
     def step(self, state, action: jax.Array):
         state = self.env.step(state, action)

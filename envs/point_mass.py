@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
-from envs.goal_reaching import GoalReachingEnv
+from envs.goal_reaching import GOAL_RADIUS, GoalReachingEnv
 from envs.mjx_system import MjxSystem, MjxTask
 
 MASS = 1.0
@@ -143,6 +143,21 @@ class PointMass(MjxTask, GoalReachingEnv):
         """Box (low, high) of states from which the certificates are sampled."""
         high = jnp.array([ARENA, ARENA, V_MAX, V_MAX])
         return -high, high
+
+    def planar_state(self, xy: jax.Array, heading: float = jnp.pi / 4, speed: float = 0.0) -> jax.Array:
+        """The state at position xy (2,) moving at `speed` along `heading` (for drawings)."""
+        return jnp.array([xy[0], xy[1], speed * jnp.cos(heading), speed * jnp.sin(heading)])
+
+    def draw_layout(self, ax, s: jax.Array | None = None) -> None:
+        """Draws the hazards, the nominal start and the goal region on ax."""
+        import matplotlib.patches as patches
+
+        for c in HAZARD_CENTRES.tolist():
+            ax.add_patch(patches.Circle(tuple(c), HAZARD_RADIUS, color="tab:red", alpha=0.35, lw=0))
+        ax.add_patch(patches.Circle(tuple(GOAL.tolist()), GOAL_RADIUS, fill=False, color="tab:green", lw=2))
+        ax.set_xlim(-ARENA, ARENA)
+        ax.set_ylim(-ARENA, ARENA)
+        ax.set_aspect("equal")
 
     # ----------------------------------------------------------------- brax Env
     @property

@@ -3,7 +3,7 @@ once into one typed description that the compatibility check and the trainer sha
 
 Every piece is optional; a missing one (absent, or None) is None here. The cost signal is not a
 member but a key of the state (`info['cost']` or `metrics['cost']`): `reports_cost`, like
-`reports_goal`, traces `env.reset` abstractly to find it.
+`reports_goal`, traces `env.reset` abstractly to find it; so does `observation_size`.
 """
 
 from __future__ import annotations
@@ -77,3 +77,15 @@ def reports_cost(env) -> bool:
 def reports_goal(env) -> bool:
     """Whether the env's state carries the goal metric metrics['reached']."""
     return "reached" in jax.eval_shape(env.reset, jax.random.PRNGKey(0)).metrics
+
+
+def observation_size(env) -> int | None:
+    """The length of the env's flat observation, from the shape of `env.reset`'s `obs` traced
+    abstractly (`jax.eval_shape`); None when the observation is not one flat array (a dict, say).
+
+    Brax's `PipelineEnv.observation_size` runs a whole reset eagerly, one small compiled program
+    per operation: about 40 s for an MJX env on a CPU, against about 3 s traced.
+    """
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    shape = getattr(obs, "shape", None)
+    return int(shape[0]) if shape is not None and len(shape) == 1 else None

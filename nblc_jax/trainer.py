@@ -51,7 +51,7 @@ from nblc_jax.filter import unfiltered_info
 from nblc_jax.metrics import better_evaluation
 from nblc_jax.networks import GaussianPolicy, ValueNet, gaussian_log_prob
 from nblc_jax.normalizer import RunningStats, init_stats, normalize, update_stats
-from nblc_jax.protocol import EnvProtocol, reports_goal
+from nblc_jax.protocol import EnvProtocol, observation_size, reports_goal
 from nblc_jax.safety_layer import make_action_filter, make_step_filter
 from nblc_jax.sharding import env_constraint
 
@@ -250,7 +250,9 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     """
     spec = effective_spec(config, env)
     shard = env_constraint(mesh)
-    obs_size, m = env.observation_size, env.action_size
+    obs_size, m = observation_size(env), env.action_size
+    if obs_size is None:
+        raise ValueError("the trainer needs a flat array observation (state.obs of shape (d,))")
     E, T = config.num_envs, config.unroll_length
     policy_net = GaussianPolicy(config.policy_hidden, m, config.activation, config.init_log_std)
     value_net = ValueNet(config.value_hidden, config.activation)

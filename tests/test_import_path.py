@@ -142,6 +142,10 @@ class DictObsSlider(PlaygroundSlider):
     def observation_size(self):
         return {"state": (3,), "privileged_state": (4,)}
 
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(obs={"state": state.obs, "privileged_state": jnp.concatenate([state.obs, state.obs[:1]])})
+
 
 class SafeSlider(Slider):
     """The Brax-style slider with the constrained protocol but no `dynamics` and no goal: the

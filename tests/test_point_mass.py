@@ -112,6 +112,9 @@ def test_constraint_at_known_points():
     far = np.hypot(3.0 - 1.2, 3.0 - 1.2) - 0.5
     assert float(ENV.constraint(st(3.0, 3.0))) == pytest.approx(far, abs=1e-5)
     assert np.all(np.isfinite(np.asarray(jax.grad(ENV.constraint)(st(0.0, 0.0)))))
+    # the drawings' planar states (experiments.evaluate): position as given, speed along heading
+    np.testing.assert_allclose(ENV.planar_state(jnp.array([1.2, 0.0]), heading=jnp.pi / 2, speed=2.0),
+                               [1.2, 0.0, 0.0, 2.0], atol=1e-6)
 
 
 def _state_at(x, y, vx=0.0, vy=0.0):

@@ -5,7 +5,7 @@ import pytest
 
 import envs
 from nblc_jax.algos import ALGOS
-from nblc_jax.protocol import MODEL_PIECES, EnvProtocol, reports_cost, reports_goal
+from nblc_jax.protocol import MODEL_PIECES, EnvProtocol, observation_size, reports_cost, reports_goal
 
 
 @pytest.mark.parametrize("name", ["unicycle", "quadrotor"])
@@ -16,6 +16,8 @@ def test_registered_tasks_have_the_model_and_their_cost_only_view_only_dt(name):
     assert not bare.has_model and bare.dt == env.dt
     assert bare.missing(MODEL_PIECES) == ["cert_domain", "cert_state", "constraint", "state_size"]
     assert reports_cost(env) and reports_cost(envs.cost_only(env)) and reports_goal(env)
+    # the observation's size traced from reset (Brax's own property runs a reset eagerly)
+    assert observation_size(env) == observation_size(envs.cost_only(env)) == env.observation_size
 
 
 class _Bare:
