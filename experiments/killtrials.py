@@ -28,13 +28,14 @@ import sys
 import tempfile
 import time
 
-TINY_RUN = [
-    "--env=unicycle", "--algo=nblc", "--seeds=2", "--num-envs=32", "--total-steps=6144",
-    "--set", "unroll_length=16", "--set", "num_minibatches=4", "--set", "num_epochs=2",
-    "--set", "num_evals=4", "--set", "num_eval_envs=8", "--set", "final_eval_episodes=16",
-    "--set", "episode_length=64", "--set", "cert_pretrain_steps=20", "--set", "replay_size=512",
-    "--set", "cert_batch=64",
+# The tiny run's flags (tests/conftest.py's TINY_CLI is this list): 6144 env steps, tiny sizes.
+TINY_FLAGS = [
+    "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",
+    "--set", "num_epochs=2", "--set", "num_evals=4", "--set", "num_eval_envs=8",
+    "--set", "final_eval_episodes=16", "--set", "episode_length=64", "--set", "cert_pretrain_steps=20",
+    "--set", "replay_size=512", "--set", "cert_batch=64",
 ]
+TINY_RUN = ["--env=unicycle", "--algo=nblc", "--seeds=2", *TINY_FLAGS]
 TIMINGS = ("wall_s", "compile_s", "train_s", "train_env_steps_per_s")
 
 
@@ -42,13 +43,15 @@ def _run(args, **kw):
     return subprocess.run([sys.executable, "-m", "experiments.run", *args], capture_output=True, text=True, **kw)
 
 
-def _summary(out):
+def summary_without_timings(out):
+    """A run directory's summary.json without its wall-clock entries."""
     with open(os.path.join(out, "summary.json")) as f:
         s = json.load(f)
     return {k: v for k, v in s.items() if k not in TIMINGS}
 
 
-def _curves(out):
+def curves_without_wall(out):
+    """A run directory's curves.csv rows without their wall-clock column."""
     with open(os.path.join(out, "curves.csv")) as f:
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
 
@@ -110,7 +113,10 @@ def main(argv=None) -> int:
         print(f"error: the reference run failed:\n{res.stderr.strip()[-2000:]}", file=sys.stderr)
         return 1
     print(f"reference: {span:.1f} s ({ref})")
-    summary, curves = _summary(ref), _curves(ref)
+    summary, curves = summary_without_timings(ref), curves_without_wall(ref)
+
+    def matches(out):
+        return summary_without_timings(out) == summary and curves_without_wall(out) == curves
     tally = {"identical": 0, "differ": 0, "resume failed": 0, "finished before the kill": 0}
     for i in range(args.trials):
         out = os.path.join(root, f"trial{i:02d}")
@@ -127,7 +133,7 @@ def main(argv=None) -> int:
             killed = _kill_after(proc, _after_rows(out, rows, delay))
             where = f"{delay:.2f} s after curve row {rows}"
         if not killed:
-            same = proc.returncode == 0 and _summary(out) == summary and _curves(out) == curves
+            same = proc.returncode == 0 and matches(out)
             if i % 2 == 0:
                 span = min(span, at)  # a faster machine than the reference's: draw later kills earlier
             outcome = "finished before the kill" if same else "differ"
@@ -143,7 +149,7 @@ def main(argv=None) -> int:
             res = _run([f"--resume={out}", "--quiet", f"--compile-cache={cache}"])
         if res.returncode != 0:
             outcome = "resume failed"
-        elif _summary(out) == summary and _curves(out) == curves:
+        elif matches(out):
             outcome = "identical"
         else:
             outcome = "differ"

@@ -25,6 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import pytest  # noqa: E402
 
+from experiments.killtrials import TINY_FLAGS  # noqa: E402
 from nblc_jax.config import Config  # noqa: E402
 
 
@@ -172,12 +173,7 @@ def lapack_calls(env, s, a):
 
 
 # The same tiny run through the command line's flags.
-TINY_CLI = [
-    "--num-envs=32", "--total-steps=6144", "--set", "unroll_length=16", "--set", "num_minibatches=4",
-    "--set", "num_epochs=2", "--set", "num_evals=4", "--set", "num_eval_envs=8",
-    "--set", "final_eval_episodes=16", "--set", "episode_length=64", "--set", "cert_pretrain_steps=20",
-    "--set", "replay_size=512", "--set", "cert_batch=64",
-]
+TINY_CLI = TINY_FLAGS
 
 
 @pytest.fixture

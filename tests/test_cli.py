@@ -12,6 +12,8 @@ import time
 import pytest
 from conftest import TINY_CLI
 
+from experiments.killtrials import curves_without_wall, summary_without_timings
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = TINY_CLI
 
@@ -71,19 +73,6 @@ def test_malformed_config_file(tmp_path):
     path.write_text('{"num_envs": 8,')
     out = cli(f"--config={path}")
     assert out.returncode == 2 and "not valid JSON" in out.stderr and "Traceback" not in out.stderr
-
-
-def _summary_without_timings(path):
-    with open(path) as f:
-        s = json.load(f)
-    for k in ("wall_s", "compile_s", "train_s", "train_env_steps_per_s"):
-        s.pop(k)
-    return s
-
-
-def _curves_without_wall(path):
-    with open(path) as f:
-        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
 
 
 @pytest.fixture(scope="module")
@@ -152,8 +141,8 @@ def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
     res = cli(f"--resume={out}")
     assert res.returncode == 0, (where, res.stderr)
     assert "resuming" in res.stdout, where
-    assert _summary_without_timings(out / "summary.json") == _summary_without_timings(reference / "summary.json")
-    assert _curves_without_wall(out / "curves.csv") == _curves_without_wall(reference / "curves.csv")
+    assert summary_without_timings(out) == summary_without_timings(reference)
+    assert curves_without_wall(out) == curves_without_wall(reference)
 
 
 def test_certcheck_rejects_an_algorithm_without_a_barrier():
