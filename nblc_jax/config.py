@@ -123,6 +123,12 @@ class Config:
     # experience labels: the policy's own (mean) action as one more probe (measured, not the
     # default: docs/dev-notes.md)
     feedback_probe: bool = False
+    # experience labels: where the filter changed the proposal, the state the proposal leads to
+    # (one simulated step, never executed) is labelled by its probes too
+    frontier_probe: bool = False
+    # experience labels: the states where a probe first meets a cost are stored as unsafe, and
+    # count as seen (they arm the filter): the simulator's costs, which no rollout has paid
+    probe_hits: bool = False
     lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
 
     # ------------------------------------------------------------ validation

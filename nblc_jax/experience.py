@@ -82,28 +82,35 @@ def state_cost(state) -> Array:
     return jnp.zeros_like(state.reward)
 
 
-def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None):
+class ProbeOutcome(NamedTuple):
+    """What `probe_rollouts` saw of J probes from one state (each field has leading axis J)."""
+
+    first_obs: Array  # (J, n) the observation after each probe's first step
+    escapes: Array  # (J,) 1 where the probe meets no cost before the horizon or its episode ends
+    ends: Any  # the J end states (a pytree)
+    hits: Any  # the J states at which each probe first met a cost (a pytree; where escapes = 0)
+
+
+def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None) -> ProbeOutcome:
     """Each probe action held for `horizon` steps of the env from state x, through `step`; with
     `policy` (one env state -> action), one more probe that acts by it at every step: a feedback
     probe, which can hold an unstable system (no constant action balances a pole) and follows the
-    path the policy means to take.
-
-    Returns (o'_j (J, n), the observation after the first step of each probe; escapes_j (J,),
-    1 where the probe meets no cost before the horizon or before its episode terminates;
-    the J end states, a pytree of leading axis J), J = len(probes) (+ 1 with a policy).
+    path the policy means to take. J = len(probes) (+ 1 with a policy); x is not changed.
     """
     def run(action):
         def body(carry, _):
-            state, hit, over = carry
+            state, hit, over, hit_state = carry
             state = step(state, action(state))
-            hit = hit | ((state_cost(state) > 0) & ~over)
+            new_hit = (state_cost(state) > 0) & ~over & ~hit
+            hit_state = jax.tree.map(lambda a, b: jnp.where(new_hit, a, b), state, hit_state)
             over = over | (state.done > 0)
-            return (state, hit, over), None
+            return (state, hit | new_hit, over, hit_state), None
 
         first = step(x, action(x))
         hit0 = state_cost(first) > 0
-        (end, hit, _), _ = jax.lax.scan(body, (first, hit0, first.done > 0), None, length=horizon - 1)
-        return observe(first), 1.0 - hit.astype(jnp.float32), end
+        carry = (first, hit0, first.done > 0, first)
+        (end, hit, _, hits), _ = jax.lax.scan(body, carry, None, length=horizon - 1)
+        return ProbeOutcome(observe(first), 1.0 - hit.astype(jnp.float32), end, hits)
 
     out = jax.vmap(lambda a: run(lambda _: a))(probes)
     if policy is None:
@@ -273,19 +280,56 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         policy = policy if config.feedback_probe else None
         return probe_rollouts(env.step, observe, x, probes, config.label_horizon, policy)
 
-    def explore_rows(key, ends, policy):
-        """Labelled rows at states the rollouts never visited: for each row, the end state of one
-        of its probes (drawn at random), itself labelled by its own probes. This reaches H steps
-        beyond the visited states, where a barrier learned from visits alone has no evidence."""
-        k = jax.tree.leaves(ends)[0].shape[0]
-        j = jax.random.randint(key, (k,), 0, J)
-        x = jax.tree.map(lambda v: v[jnp.arange(k), j], ends)
-        probe_obs, escapes, _ = jax.vmap(lambda x: lookahead(x, policy))(x)
-        safe = jnp.max(escapes, axis=-1)
+    def unvisited_rows(x, policy, arrived_safe=1.0):
+        """Labelled rows at k states x the rollouts never visited, each labelled by its own
+        probes (safe when some probe escapes), and unsafe where `arrived_safe` (k,) is 0."""
+        out = jax.vmap(lambda x: lookahead(x, policy))(x)
+        probe_obs = out.first_obs
+        safe = jnp.max(out.escapes, axis=-1) * arrived_safe
         return {
             "obs": jax.vmap(observe)(x), "next_obs": probe_obs[:, -1], "probe_obs": probe_obs,
-            "unsafe_next": jnp.zeros(k), "unsafe": 1.0 - safe, "safe": safe,
+            "unsafe_next": jnp.zeros_like(safe), "unsafe": 1.0 - safe, "safe": safe,
         }
+
+    def explore_rows(key, ends, policy):
+        """For each row, the end state of one of its probes (drawn at random). This reaches H
+        steps beyond the visited states, where a barrier learned from visits alone has no
+        evidence."""
+        k = jax.tree.leaves(ends)[0].shape[0]
+        j = jax.random.randint(key, (k,), 0, J)
+        return unvisited_rows(jax.tree.map(lambda v: v[jnp.arange(k), j], ends), policy)
+
+    def frontier_rows(key, flat, k, policy):
+        """Where the filter changed the proposal: the state the proposal leads to, one simulated
+        step from x_t (never executed), up to k of them (random among the changed). The filter's
+        refusals are where a wrong barrier walls the policy in; labelling the refused successor
+        shows the barrier what lies there without going there. Returns (rows, mask (k,))."""
+        changed = jnp.any(jnp.abs(flat["a_exec"] - flat["a_nom"]) > 1e-6, axis=-1)
+        score = changed + 0.5 * jax.random.uniform(key, changed.shape)
+        _, idx = jax.lax.top_k(score, k)
+        x = jax.tree.map(lambda v: v[idx], flat["env_state"])
+        x_next = jax.vmap(env.step)(x, flat["a_nom"][idx])
+        arrived_safe = (state_cost(x_next) <= 0).astype(jnp.float32)
+        return unvisited_rows(x_next, policy, arrived_safe), changed[idx].astype(jnp.float32)
+
+    def probe_hit_rows(key, groups, k):
+        """Up to k of the states where a probe first met a cost (random among them), as unsafe
+        rows with their own one-step probe look-ahead: the simulator's costs, which the rollouts
+        have not paid. Returns (rows, mask (k,))."""
+        hits = jax.tree.map(lambda *v: jnp.concatenate([u.reshape(-1, *u.shape[2:]) for u in v]),
+                            *[g[0] for g in groups])
+        hit = jnp.concatenate([g[1].reshape(-1) for g in groups])
+        _, idx = jax.lax.top_k(hit + 0.5 * jax.random.uniform(key, hit.shape), k)
+        x = jax.tree.map(lambda v: v[idx], hits)
+        probe_obs = jax.vmap(lambda x: jax.vmap(lambda a: observe(env.step(x, a)))(probes))(x)
+        if config.feedback_probe:  # the policy's own action is the J-th probe
+            probe_obs = jnp.concatenate(
+                [probe_obs, jax.vmap(lambda x: observe(env.step(x, policy(x))))(x)[:, None]], axis=1)
+        zeros = jnp.zeros(k)
+        return {
+            "obs": jax.vmap(observe)(x), "next_obs": probe_obs[:, 0], "probe_obs": probe_obs,
+            "unsafe_next": zeros, "unsafe": jnp.ones(k), "safe": zeros,
+        }, hit[idx]
 
     def update_buffers(bufs, key, flat, perm, policy=None):
         """Stores this rollout's danger transitions and a uniform draw of the others.
@@ -297,6 +341,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         if config.feedback_probe and policy is None:
             raise ValueError("feedback_probe needs the policy: update_buffers(..., policy=fn)")
         k_pick, k_explore = jax.random.split(key)
+        k_frontier, k_hits = jax.random.fold_in(key, 2), jax.random.fold_in(key, 3)
         # Danger transitions first (up to n_new, random among them), as rows under a mask.
         score = flat["danger"] + 0.5 * jax.random.uniform(k_pick, flat["danger"].shape)
         _, danger_idx = jax.lax.top_k(score, n_new)
@@ -304,8 +349,8 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
 
         def rows(idx):
             x = jax.tree.map(lambda v: v[idx], flat["env_state"])
-            probe_obs, escapes, ends = jax.vmap(lambda x: lookahead(x, policy))(x)
-            escapes = jnp.max(escapes, axis=-1)
+            probe_obs, escapes_j, ends, hits = jax.vmap(lambda x: lookahead(x, policy))(x)
+            escapes = jnp.max(escapes_j, axis=-1)
             safe = jnp.maximum(flat["safe"][idx], escapes)
             return {
                 "obs": flat["s"][idx],
@@ -314,16 +359,23 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
                 "unsafe_next": (flat["cost"][idx] > 0).astype(jnp.float32),
                 "unsafe": 1.0 - safe,
                 "safe": safe,
-            }, ends
+            }, ends, (hits, 1.0 - escapes_j)
 
-        danger_rows, _ = rows(danger_idx)
-        any_rows, ends = rows(any_idx)
+        danger_rows, _, danger_hits = rows(danger_idx)
+        any_rows, ends, any_hits = rows(any_idx)
         n_explore = max(1, int(EXPLORE_FRACTION * n_new))
         explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends), policy)
         danger = transition_replay_add(bufs.danger, danger_rows, flat["danger"][danger_idx])
         any_ = transition_replay_add(bufs.any, any_rows, jnp.ones(n_new))
         any_ = transition_replay_add(any_, explored, jnp.ones(n_explore))
+        if config.frontier_probe:
+            frontier, changed = frontier_rows(k_frontier, flat, n_explore, policy)
+            any_ = transition_replay_add(any_, frontier, changed)
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
+        if config.probe_hits:
+            hit_rows, hit = probe_hit_rows(k_hits, (danger_hits, any_hits), n_explore)
+            danger = transition_replay_add(danger, hit_rows, hit)
+            seen = seen + jnp.sum(hit)
         stats = update_stats(bufs.stats, flat["s"])
         return ExperienceBuffers(danger, any_, stats, seen, bufs.accuracy)
 

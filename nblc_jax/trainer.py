@@ -646,7 +646,8 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
             )(traj.cost, traj.term, traj.done)
             rollout = {
                 "env_state": flatten(traj.env_state), "s": flat["s"], "s_next": flat["s_next"],
-                "a_exec": flat["a_exec"], "cost": traj.cost.reshape(T * E),
+                "a_exec": flat["a_exec"], "a_nom": jnp.clip(flat["a_raw"], -1.0, 1.0),
+                "cost": traj.cost.reshape(T * E),
                 "safe": safe.reshape(T * E), "danger": danger.reshape(T * E),
             }
             return xcerts.update_buffers(bufs, key, rollout, perm, policy=mean_action(ts))

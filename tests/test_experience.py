@@ -66,11 +66,14 @@ def test_the_feedback_probe_certifies_what_no_constant_action_can():
     probes = jnp.array([[-1.0], [0.0], [1.0]])
     policy = lambda state: jnp.clip(-2.0 * state.obs, -1.0, 1.0)  # noqa: E731
     run = jax.jit(lambda x: probe_rollouts(step, lambda s: s.obs, x, probes, 20, policy))
-    first, escapes, ends = run(x0)
+    first, escapes, ends, hits = run(x0)
     np.testing.assert_array_equal(escapes, [0, 0, 0, 1])
     np.testing.assert_allclose(first[:, 0], [0.45, 0.55, 0.65, 0.45], rtol=1e-6)
     assert float(ends.obs[3, 0]) == pytest.approx(0.5 * 0.9**20, rel=1e-4)
     assert float(x0.obs[0]) == 0.5
+    hit_x = np.asarray(hits.obs[:3, 0])  # each constant probe's first state beyond |x| = 1
+    before = (hit_x - 0.1 * np.asarray(probes[:, 0])) / 1.1  # x' = 1.1 x + 0.1 a, inverted
+    assert np.all(np.abs(hit_x) > 1) and np.all(np.abs(before) <= 1)
     without = probe_rollouts(step, lambda s: s.obs, x0, probes, 20)[1]  # constant probes only
     np.testing.assert_array_equal(without, [0, 0, 0])
 
@@ -248,3 +251,39 @@ def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lag
         else:  # the candidate of largest c
             assert np.all(np.asarray(info["feasible"]) == 0)
             assert moved.all() and np.all(np.asarray(info["intervened"]) == 1)
+
+
+def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
+    """On the slider, sliding toward its unsafe region x > 1.3 with no cost paid yet: with
+    `probe_hits` the states where a probe first meets the cost join the danger buffer as unsafe
+    and arm the filter (`unsafe_seen`); with `frontier_probe` the state that each refused
+    proposal leads to (one simulated step) joins the other buffer, labelled by its own probes.
+    Neither option touches the buffers when off."""
+    env = Slider()
+    E = 16
+    x = jnp.stack([jnp.linspace(0.5, 1.25, E), jnp.full(E, 0.5)], -1)
+    states = jax.vmap(lambda s: State(s, env._obs(s), jnp.zeros(()), jnp.zeros(()), {"cost": jnp.zeros(())}, {}))(x)
+    a_nom = jnp.ones((E, 1))
+    refused = jnp.arange(E) >= E // 2
+    flat = {
+        "env_state": states, "s": states.obs, "s_next": states.obs, "a_nom": a_nom,
+        "a_exec": jnp.where(refused[:, None], -1.0, a_nom), "cost": jnp.zeros(E),
+        "safe": jnp.zeros(E), "danger": jnp.zeros(E),
+    }
+    base = tiny_config(algo="nblc", replay_size=512)  # 16 rows a refresh, 4 explored
+    out = {}
+    for on in (False, True):
+        xc = make_experience_certificates(env, base.replace(probe_hits=on, frontier_probe=on))
+        bufs = xc.init_buffers(states.obs)
+        out[on] = jax.jit(xc.update_buffers)(bufs, jax.random.PRNGKey(0), flat, jnp.arange(E))
+    off, on = out[False], out[True]
+    assert float(off.unsafe_seen) == 0 and int(off.danger.size) == 0 and int(off.any.size) == 20
+    n_hit = int(on.danger.size)
+    assert float(on.unsafe_seen) == n_hit > 0  # armed by the simulator's costs alone
+    hit_x = np.asarray(on.danger.obs[:n_hit, 0])
+    assert np.all(hit_x > 1.3) and np.all(np.asarray(on.danger.unsafe[:n_hit]) == 1)
+    assert int(on.any.size) == 24  # + the 4 refused proposals' successors
+    succ = jax.vmap(env.step)(jax.tree.map(lambda v: v[refused], states), a_nom[refused]).obs
+    rows = np.asarray(on.any.obs[20:24])
+    assert all(np.min(np.abs(np.asarray(succ) - r).sum(-1)) < 1e-6 for r in rows)
+    np.testing.assert_array_equal(on.any.obs[:20], off.any.obs[:20])  # the rest as without
