@@ -124,10 +124,10 @@ class Config:
     # default: docs/dev-notes.md)
     feedback_probe: bool = False
     # experience labels: where the filter changed the proposal, the state the proposal leads to
-    # (one simulated step, never executed) is labelled by its probes too
-    frontier_probe: bool = False
-    # experience labels: the states where a probe first meets a cost are stored as unsafe, and
-    # count as seen (they arm the filter): the simulator's costs, which no rollout has paid
+    # (one simulated step, never executed) is labelled by its probes too (docs/method.md 4b)
+    frontier_probe: bool = True
+    # experience labels: the states where a probe first meets a cost are stored as unsafe and
+    # count as seen (they arm the filter); measured, not the default (docs/results.md)
     probe_hits: bool = False
     lyap_eps: float = 0.01  # eps in V = |phi(s) - phi(s_goal)|^2 + eps |s - s_goal|^2
 

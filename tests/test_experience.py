@@ -193,7 +193,7 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     """The slider with only a cost (no model, constraint or goal), from safe starts: nblc's
     barrier, learned from its own violations, ends negative beyond the unsafe boundary and
     positive well inside it, and cuts the violations against ppo's at the same budget and seed
-    (measured on the CPU: 570 against 6151 steps; 3787 before the cost-only nblc had the
+    (measured on the CPU before `frontier_probe`: 570 against 6151 steps; 3787 before the cost-only nblc had the
     Lagrangian and its extra barrier steps)."""
     env = Slider()
     env.start_high = 1.0
