@@ -2,10 +2,16 @@
 
     python -m experiments.run --env=unicycle [--algo=nblc] [--seeds=N] [--total-steps=N]
         [--num-envs=N] [--out=DIR] [--config=FILE] [--set KEY=VALUE ...] [--resume DIR]
+        [--distributed [--heartbeat-timeout=S]]
 
 Writes to the run directory: config.json, run.json, curves.csv (one row per evaluation and
 seed, appended as training goes), summary.json, curves.png, checkpoints/ (orbax), tb/
-(TensorBoard). Exit codes: 0 done, 1 training diverged (NaN), 2 bad input, 130 interrupted.
+(TensorBoard). Exit codes: 0 done, 1 training diverged (NaN) or another process of a
+--distributed run failed, 2 bad input, 130 interrupted.
+
+--distributed: one of several processes of one run (jax.distributed; every process gets the same
+arguments, process 0 writes the files). On one machine `python -m experiments.launch` starts them;
+docs/performance.md gives the commands under SLURM and elsewhere.
 """
 
 from __future__ import annotations
@@ -49,7 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=int, default=1, help="evaluations between checkpoints")
     p.add_argument("--quiet", action="store_true", help="no per-evaluation progress lines")
     p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-host; see docs/performance.md)")
+                   help="one of several processes: jax.distributed.initialize() from $JAX_COORDINATOR_ADDRESS, "
+                        "$JAX_NUM_PROCESSES, $JAX_PROCESS_ID or the cluster manager (docs/performance.md)")
+    p.add_argument("--heartbeat-timeout", type=int, default=None, metavar="S",
+                   help="with --distributed: a process silent for S s is declared dead and the others stop "
+                        "with an error (default JAX's, 100)")
     add_cache_flags(p)
     return p
 
@@ -154,20 +164,34 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     return env, config, meta
 
 
+def _is_main() -> bool:
+    """Process 0, or the only process (also when jax.distributed did not start)."""
+    import jax
+
+    return jax.process_index() == 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from nblc_jax.config import ConfigError
-    import envs
+    from nblc_jax.multihost import DistributedError, initialize
 
     try:
         args = build_parser().parse_args(argv)
+        if args.heartbeat_timeout is not None and (not args.distributed or args.heartbeat_timeout < 1):
+            raise UsageError("--heartbeat-timeout needs --distributed and a value >= 1")
         if args.distributed:
-            import jax
+            initialize(heartbeat_s=args.heartbeat_timeout)  # before anything touches a device
+    except (UsageError, DistributedError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import envs  # its modules hold arrays: the backend starts here, after jax.distributed
 
-            jax.distributed.initialize()  # reads JAX_COORDINATOR_ADDRESS etc. or the cluster's
+    try:
         env, config, meta = resolve(args)
         set_up_cache(args)
     except (UsageError, ConfigError, envs.EnvError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        if not args.distributed or _is_main():  # every process meets the same error
+            print(f"error: {e}", file=sys.stderr)
         return 2
     from experiments.runner import Run
 

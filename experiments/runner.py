@@ -5,6 +5,12 @@ iterations then an evaluation, as three compiled programs (iterations, evaluatio
 Between chunks the host appends to curves.csv, writes TensorBoard scalars, prints a progress line
 and saves a checkpoint, so a run killed at any point keeps everything up to its last evaluation,
 and `--resume` continues from the last checkpoint with bit-identical results on CPU.
+
+Under several processes (`--distributed`) every process runs this loop on its own devices and
+the same collectives in the same order; arrays reach the host through `multihost.to_host` (an
+all-gather, so every process holds the same metrics and takes the same branches), and only
+process 0 prints and writes the run's files (config.json, run.json, curves.csv, summary.json,
+curves.png, tb/). Orbax writes the checkpoints from every process, each its own shards.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nblc_jax import metrics as M
+from nblc_jax import multihost
 from nblc_jax import sharding
 from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer
 from nblc_jax.config import Config
@@ -55,7 +62,8 @@ def _seed_slice(tree, i):
 
 class Run:
     def __init__(self, env, config: Config, meta: dict[str, Any], quiet: bool = False):
-        self.env, self.config, self.meta, self.quiet = env, config, meta, quiet
+        self.main = multihost.is_main()  # process 0: prints and writes the run's files
+        self.env, self.config, self.meta, self.quiet = env, config, meta, quiet or not self.main
         self.out = meta["out"]
         self.seeds = int(meta["seeds"])
         self.has_goal = reports_goal(env)
@@ -81,6 +89,8 @@ class Run:
         return os.path.join(self.out, name)
 
     def _write_json(self, name: str, obj: Any) -> None:
+        if not self.main:
+            return
         tmp = self._path(name + ".tmp")
         with open(tmp, "w") as f:
             json.dump(obj, f, indent=2)
@@ -89,6 +99,11 @@ class Run:
     def _log(self, msg: str) -> None:
         if not self.quiet:
             print(msg, flush=True)
+
+    def _error(self, msg: str) -> None:
+        """One line on stderr, from process 0 only: every process meets the same error."""
+        if self.main:
+            print(f"error: {msg}", file=sys.stderr, flush=True)
 
     def _compile_all(self, keys):
         """Compiles init, a chunk's iterations, the evaluation and a chunk's close concurrently
@@ -141,7 +156,7 @@ class Run:
         if self.mesh.size > 1:
             keys = sharding.shard_seeds(keys, self.mesh)
         ev = self.programs["evaluate"](ts, keys)
-        return jax.device_get(ev) if to_host else ev
+        return multihost.to_host(ev) if to_host else ev
 
     def _chunk(self, ts, train: bool = True):
         """One chunk, as `trainer.run_chunk` computes it: the iterations, the evaluation and the
@@ -151,7 +166,7 @@ class Run:
         if train:
             ts = self.programs["iterate"](ts)
         ts, m = self.programs["close"](ts, self._evaluate(ts, EVAL_STREAM, to_host=False), jnp.asarray(train))
-        return ts, jax.device_get(m)
+        return ts, multihost.to_host(m)
 
     # ------------------------------------------------------------------ rows
     def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
@@ -182,6 +197,8 @@ class Run:
         return rows
 
     def _append_rows(self, rows) -> None:
+        if not self.main:
+            return
         path = self._path("curves.csv")
         new = not os.path.exists(path)
         with open(path, "a", newline="") as f:
@@ -196,7 +213,7 @@ class Run:
     def _truncate_rows(self, last_index: int) -> None:
         """Drops rows written after the checkpoint being resumed from."""
         path = self._path("curves.csv")
-        if not os.path.exists(path):
+        if not self.main or not os.path.exists(path):
             return
         with open(path) as f:
             rows = [r for r in csv.DictReader(f) if int(r["eval_index"]) <= last_index]
@@ -219,13 +236,14 @@ class Run:
         os.makedirs(self.out, exist_ok=True)
         if not resume:
             if os.path.exists(self._path("curves.csv")):
-                print(f"error: {self.out} already holds a run; use --resume or another --out", file=sys.stderr)
+                self._error(f"{self.out} already holds a run; use --resume or another --out")
                 return 2
+            multihost.barrier("checked the run directory")  # before process 0 writes into it
             self._write_json("config.json", cfg.to_dict())
             self._write_json("run.json", self.meta)
         from experiments.tb import TensorBoard
 
-        tb = TensorBoard(self._path("tb"))
+        tb = TensorBoard(self._path("tb") if self.main else None)
         ckpt = Checkpointer(self._path("checkpoints"))
         t_start = time.perf_counter()
         keys = jax.random.split(jax.random.PRNGKey(int(self.meta["seed"])), self.seeds)
@@ -251,7 +269,7 @@ class Run:
                 self._record(m, None, 0, wall_before + time.perf_counter() - t_start, tb)
                 prev = m["totals"]
             else:
-                prev = jax.device_get(ts.totals)
+                prev = multihost.to_host(ts.totals)
             for index in range(start_index + 1, n_chunks + 1):
                 t0 = time.perf_counter()
                 ts, m = self._chunk(ts)
@@ -266,14 +284,24 @@ class Run:
                                           "train_s": self.timings["train_s"]})
             final = self._final_eval(ts)
         except Diverged as e:
-            print(f"error: training diverged: {e}; data up to the last evaluation is in {self.out}", file=sys.stderr)
+            self._error(f"training diverged: {e}; data up to the last evaluation is in {self.out}")
             self._finish(None, None, "diverged", t_start)
             return 1
         except CheckpointMismatch as e:
-            print(f"error: {e}", file=sys.stderr)
+            self._error(str(e))
             return 2
+        except jax.errors.JaxRuntimeError as e:
+            if multihost.process_count() == 1:
+                raise
+            # another process died or stopped answering (a collective or a checkpoint barrier failed)
+            why = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            print(f"error: process {jax.process_index()} of {multihost.process_count()}: a step across the "
+                  f"processes failed (did another process stop?): {why}", file=sys.stderr)
+            return 1
         except KeyboardInterrupt:
-            print(f"interrupted; data and the last checkpoint are in {self.out} (continue with --resume {self.out})", file=sys.stderr)
+            if self.main:
+                print(f"interrupted; data and the last checkpoint are in {self.out} (continue with --resume {self.out})",
+                      file=sys.stderr)
             self._finish(None, None, "interrupted", t_start)
             return 130
         finally:
@@ -312,10 +340,10 @@ class Run:
         stream apart from the evaluations that chose the parameters."""
         calls = -(-self.config.final_eval_episodes // self.config.num_eval_envs)
         chosen = self.trainer.selected(ts)  # keep_best: each seed's best evaluation's parameters
-        self.selected_steps = None if ts.best is None else np.asarray(jax.device_get(ts.best.env_steps)).reshape(-1)
+        self.selected_steps = None if ts.best is None else np.asarray(multihost.to_host(ts.best.env_steps)).reshape(-1)
         parts = [self._evaluate(chosen, FINAL_STREAM + i) for i in range(calls)]
         ev = {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
-        return ev, jax.device_get(ts.totals)
+        return ev, multihost.to_host(ts.totals)
 
     def _per_seed(self, ev, totals) -> list[dict[str, Any]]:
         """The final metrics of each seed, for intervals over seeds."""
@@ -348,6 +376,9 @@ class Run:
         return out
 
     def _finish(self, ts, final, status, t_start, wall_before: float = 0.0) -> None:
+        """Writes summary.json and curves.png (process 0) from host copies: no collective here."""
+        if not self.main:
+            return
         summary: dict[str, Any] = {
             "status": status,
             "env": self.meta["env"],

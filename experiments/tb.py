@@ -4,7 +4,12 @@ from __future__ import annotations
 
 
 class TensorBoard:
-    def __init__(self, logdir: str):
+    """Scalars to `logdir`; writes nothing where logdir is None (a process other than 0)."""
+
+    def __init__(self, logdir: str | None):
+        if logdir is None:
+            self._writer = None
+            return
         try:
             from tensorboardX import SummaryWriter
         except ImportError:  # logging is a convenience; a run never fails for it
