@@ -8,6 +8,11 @@ interrupted save never leaves a half-written checkpoint behind.
 Orbax refuses arrays of size zero (MJX data has some, e.g. `act` of a model without actuator
 state), so the state is saved as the list of its non-empty leaves; restoring rebuilds the tree
 from a state of the same structure, whose empty leaves carry no data anyway.
+
+Under several processes (jax.distributed) every process calls save and restore with its part of
+the global arrays: orbax writes each process's shards (state/ocdbt.process_<i>) and the
+metadata from process 0, and restores each process's shards onto its devices; the directory
+must be one that every process sees (one machine, or a shared file system).
 """
 
 from __future__ import annotations
@@ -81,3 +86,15 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def load_arrays(directory: str, step: int) -> list:
+    """The non-empty leaves of checkpoint `step` under `directory` (a run's checkpoints/), as
+    numpy arrays in the order of the state's leaves: for comparing runs, whatever devices or
+    processes wrote them."""
+    import numpy as np
+
+    path = os.path.join(os.path.abspath(directory), str(step), "state")
+    reader = ocp.PyTreeCheckpointer()
+    tree = reader.metadata(path).item_metadata.tree
+    return reader.restore(path, restore_args=jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree))
