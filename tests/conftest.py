@@ -39,11 +39,12 @@ SHARED_COMPILES = {
     "tests/test_filter.py": None, "tests/test_filter_adversarial.py": None,  # lru_cache'd jits
     "tests/test_cartpole.py": None, "tests/test_point_mass.py": None,  # module-level jits
     "tests/test_cli.py": "finished_run",  # only the tests of its module-scoped run
+    "tests/test_sharding.py": "four_devices",  # its 4-device runs are the two-process test's reference
 }
 RUN_FIRST = [
     "tests/test_notebooks.py::",  # one xdist_group of its own (the file's mark), trains five times
     "tests/test_import_path.py::test_safe_algorithms_train_a_constrained_env_from_an_import_path[SafePlaygroundSlider]",
-    "tests/test_sharding.py::test_one_and_four_devices_agree",
+    "tests/test_sharding.py::",  # its group: the 4-device subprocess, then the two-process run
     "tests/test_tasks.py::test_short_nblc_run_from_the_cli[cartpole]",
     "tests/test_cli.py::test_a_run_writes_its_files",  # its group: the module-scoped run, resume
     "tests/test_trainer.py::test_vmapped_seeds_equal_separate_runs_with_the_filter",
