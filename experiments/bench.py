@@ -9,8 +9,10 @@
         per env count: training env-steps/s of ppo, nblc and Brax's PPO at equal settings, the
         rollout ceiling (env step + policy forward), the rollout with the filter, compile time
         and the compiled program's device memory;
-    python -m experiments.bench devices [--num-envs-list=4096] [--algos=ppo]
+    python -m experiments.bench devices [--num-envs-list=4096] [--algos=ppo] [--processes=1,2,4 [--cpu-devices=1]]
         weak and strong scaling over the first 1, 2, 4, 8 devices (envs sharded over them);
+        with --processes, weak scaling over groups of that many processes (jax.distributed on
+        this machine, `experiments.launch`), each with --cpu-devices CPU devices;
     python -m experiments.bench seeds [--env=unicycle] [--num-envs=4096] [--seeds=1,8,32]
         S seeds vmapped with E envs each against one seed with S*E envs, and whether device
         memory grows with the number of training chunks.
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import platform
 import statistics
 import sys
@@ -34,11 +37,18 @@ import time
 import jax
 import numpy as np
 
-import envs
-from nblc_jax import sharding
+from nblc_jax import multihost, sharding
 from nblc_jax.config import Config
 from nblc_jax.trainer import SEED_AXES, make_trainer
 from nblc_jax.xla_options import jit  # jax.jit with the options a run compiles with
+
+def _envs():
+    """The `envs` package, imported on first use: its modules hold arrays, which start JAX's
+    backend, and `bench devices --distributed` must call jax.distributed.initialize before that."""
+    import envs
+
+    return envs
+
 
 # The settings of NOTES' Brax reference run, in Brax's terms; the published inverted-pendulum
 # hyperparameters. Our trainer gets the same sizes: one iteration collects
@@ -117,7 +127,7 @@ SCALE = dict(unroll_steps=80, num_minibatches=32, num_epochs=4)  # per iteration
 def scale_config(env_name: str, algo: str, num_envs: int, iters: int) -> Config:
     """Our config for one env count: 80 steps per env per iteration, 32 minibatches, 4 epochs."""
     return Config.from_dict({
-        **envs.default_overrides(env_name), **BRAX_SETTINGS_GPU, "algo": algo, "num_envs": num_envs,
+        **_envs().default_overrides(env_name), **BRAX_SETTINGS_GPU, "algo": algo, "num_envs": num_envs,
         "unroll_length": SCALE["unroll_steps"], "num_minibatches": SCALE["num_minibatches"],
         "num_epochs": SCALE["num_epochs"], "num_evals": 1, "num_eval_envs": 128,
         "total_env_steps": iters * num_envs * SCALE["unroll_steps"], **BRAX_NETS,
@@ -136,10 +146,12 @@ def compiled_stats(compiled) -> dict:
     return {"device_bytes": int(total), "temp_bytes": int(m.temp_size_in_bytes)}
 
 
-def time_program(fn, state, repeats: int) -> tuple[list[float], dict]:
-    """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls."""
+def time_program(fn, state, repeats: int, shardings=None) -> tuple[list[float], dict]:
+    """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls.
+    shardings: the state's, pinned on input and output (a mesh's placement kept fixed)."""
     t0 = time.perf_counter()
-    compiled = jit(fn).lower(state).compile()
+    pin = {} if shardings is None else {"in_shardings": (shardings,), "out_shardings": shardings}
+    compiled = jit(fn, **pin).lower(state).compile()
     compile_s = time.perf_counter() - t0
     state = compiled(state)
     jax.block_until_ready(state)
@@ -161,7 +173,10 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
         keys = sharding.shard_seeds(keys, mesh)
     ts = jit(sharding.seed_vmap(tr.init, mesh, out_axes=SEED_AXES))(keys)
     chunk = sharding.seed_vmap(lambda t: tr.run_chunk(t)[0], mesh, in_axes=(SEED_AXES,), out_axes=SEED_AXES)
-    times, stats = time_program(chunk, ts, repeats)
+    pinned = None if mesh is None else sharding.seed_shardings(ts, SEED_AXES, mesh)
+    if pinned is not None:
+        ts = jax.device_put(ts, pinned)
+    times, stats = time_program(chunk, ts, repeats, pinned)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
     return {"steps_per_s": steps / statistics.median(times), "times": times, **stats}
 
@@ -183,8 +198,8 @@ def measure_rollout(env, cfg: Config, repeats: int) -> dict:
 
 
 def bench_scale(args) -> dict:
-    env = envs.make(args.env)
-    length = envs.default_overrides(args.env).get("episode_length", 1000)
+    env = _envs().make(args.env)
+    length = _envs().default_overrides(args.env).get("episode_length", 1000)
     results = []
     for n in [int(x) for x in args.num_envs_list.split(",")]:
         row = {"num_envs": n}
@@ -222,7 +237,7 @@ def brax_scale(env, num_envs: int, length: int, iters: int) -> dict:
 
 
 def bench_seeds(args) -> dict:
-    env = envs.make(args.env)
+    env = _envs().make(args.env)
     E = int(args.num_envs_list.split(",")[0])
     # First, while the process's peak memory is still this program's own.
     memory = memory_growth(env, scale_config(args.env, "nblc", E, args.iters))
@@ -245,7 +260,7 @@ def bench_devices(args) -> dict:
     1, 2, 4, 8 devices, envs sharded over a (1 x n) mesh. Efficiency = rate(n) / (n rate(1)),
     env-steps/s on n devices against n times one device's: for weak scaling at n times the
     envs, for strong scaling (the largest total throughout) the speedup over n."""
-    env = envs.make(args.env)
+    env = _envs().make(args.env)
     E = int(args.num_envs_list.split(",")[0])
     counts = [n for n in (1, 2, 4, 8) if n <= len(jax.devices())]
     rows = []
@@ -263,6 +278,46 @@ def bench_devices(args) -> dict:
             print(f"{mode:<6} {n} devices, {total:>7} envs: {r['steps_per_s']:>14,.0f} env-steps/s  "
                   f"efficiency {eff:.2f}", flush=True)
     return {"suite": "devices", "env": args.env, "algo": args.algos.split(",")[0], "rows": rows}
+
+
+def bench_devices_one(args) -> dict:
+    """One row of the weak scaling over processes, measured inside the group (`--distributed`):
+    envs sharded over every device of every process, `num_envs` per device."""
+    env = _envs().make(args.env)
+    n, E = len(jax.devices()), int(args.num_envs_list.split(",")[0])
+    cfg = scale_config(args.env, args.algos.split(",")[0], E * n, args.iters)
+    r = measure_training(env, cfg, args.repeats, mesh=sharding.make_mesh(1))
+    return {"processes": jax.process_count(), "devices": n, "num_envs": E * n, "steps_per_s": r["steps_per_s"],
+            "times": r["times"], "compile_s": r["compile_s"]}
+
+
+def bench_processes(args) -> dict:
+    """Weak scaling over processes: for each count P of --processes a group of P processes
+    (`experiments.launch`), each with --cpu-devices devices, `num_envs` per device.
+    Efficiency = rate(P) / (P/P0 rate(P0)), P0 the first count."""
+    import tempfile
+
+    from experiments.launch import Group, free_port, supervise
+
+    rows, base = [], None
+    own = ["--env", args.env, "--algos", args.algos, "--num-envs-list", args.num_envs_list,
+           "--repeats", str(args.repeats), "--iters", str(args.iters)]
+    with tempfile.TemporaryDirectory(prefix="nblc-bench-processes-") as tmp:
+        for P in [int(x) for x in args.processes.split(",")]:
+            out = os.path.join(tmp, f"{P}.json")
+            cmd = [sys.executable, "-m", "experiments.bench", "devices", "--distributed", *own, "--out", out]
+            code = supervise(Group(cmd, P, args.cpu_devices, free_port()), grace=10.0)
+            if code != 0:
+                raise SystemExit(f"error: the group of {P} processes failed (exit {code})")
+            with open(out) as f:
+                row = json.load(f)["rows"][0]
+            base = base or (row["steps_per_s"], P)
+            row["efficiency"] = row["steps_per_s"] / (P / base[1] * base[0])
+            rows.append(row)
+            print(f"weak   {P} processes x {args.cpu_devices} devices, {row['num_envs']:>7} envs: "
+                  f"{row['steps_per_s']:>14,.0f} env-steps/s  efficiency {row['efficiency']:.2f}", flush=True)
+    return {"suite": "devices", "mode": "processes", "env": args.env, "algo": args.algos.split(",")[0],
+            "cpu_devices_per_process": args.cpu_devices, "rows": rows}
 
 
 def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
@@ -290,12 +345,22 @@ def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
 
 def machine() -> dict:
     return {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-            "jax": jax.__version__, "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+            "jax": jax.__version__, "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
+            "cpu": _cpu_model(), "cpu_count": os.cpu_count()}
+
+
+def _cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (Linux), else what `platform` says."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
 
 
 def bench_brax(args) -> dict:
-    env = envs.make(args.env)
-    length = envs.default_overrides(args.env).get("episode_length", 1000)
+    env = _envs().make(args.env)
+    length = _envs().default_overrides(args.env).get("episode_length", 1000)
     cfg = ours_config(BRAX_SETTINGS, args.total_steps, length, args.num_evals, args.eval_envs)
     rows = {"ours_ppo": [], "brax_ppo": []}
     for r in range(args.repeats):
@@ -327,10 +392,10 @@ def bench_algos(args) -> dict:
     `--iters=N` times N iterations from the start instead. init (parameters, the certificate
     buffers and the barrier's pretraining) is timed once and reported apart.
     """
-    env = envs.make(args.env)
+    env = _envs().make(args.env)
     if args.cost_only:  # what ppo sees is the same; nblc learns its barrier from experience
-        env = envs.cost_only(env)
-    base = {**envs.default_overrides(args.env, args.cost_only), "num_envs": args.num_envs}
+        env = _envs().cost_only(env)
+    base = {**_envs().default_overrides(args.env, args.cost_only), "num_envs": args.num_envs}
     algos = args.algos.split(",")
     compiled = {}
     for algo in algos:  # compile everything first; then time samples in alternation
@@ -402,20 +467,27 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs-list", default="1024,4096,16384,65536", help="scale/seeds: env counts")
     p.add_argument("--seeds-list", default="1,8,32", help="seeds: seed counts")
     p.add_argument("--contenders", default="ceiling,rollout_filter,ppo,nblc,brax_ppo", help="scale: what to run")
+    p.add_argument("--processes", default=None, help="devices: process counts (weak scaling over processes)")
+    p.add_argument("--cpu-devices", type=int, default=1, help="devices --processes: CPU devices per process")
+    p.add_argument("--distributed", action="store_true", help=argparse.SUPPRESS)  # one process of a --processes group
     p.add_argument("--out", default=None, help="JSON file for the results")
     args = p.parse_args(argv)
+    if args.distributed:
+        multihost.initialize()  # before anything starts the backend
     args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
     if args.seeds < 1 or (args.iters is not None and args.iters < 1):
         p.error("--seeds and --iters must be >= 1")
     if args.iters is None and args.suite != "algos":
         args.iters = 10
+    if args.processes is not None and (args.suite != "devices" or args.distributed):
+        p.error("--processes is for the devices suite")
     suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds,
-              "devices": bench_devices}
+              "devices": bench_processes if args.processes else bench_devices_one if args.distributed else bench_devices}
     result = suites[args.suite](args)
     if "runs" in result:
         summarise(result)
     result["machine"] = machine()
-    if args.out:
+    if args.out and multihost.is_main():
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
     return 0
