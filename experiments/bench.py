@@ -287,8 +287,9 @@ def bench_devices_one(args) -> dict:
     n, E = len(jax.devices()), int(args.num_envs_list.split(",")[0])
     cfg = scale_config(args.env, args.algos.split(",")[0], E * n, args.iters)
     r = measure_training(env, cfg, args.repeats, mesh=sharding.make_mesh(1))
-    return {"processes": jax.process_count(), "devices": n, "num_envs": E * n, "steps_per_s": r["steps_per_s"],
-            "times": r["times"], "compile_s": r["compile_s"]}
+    row = {"processes": jax.process_count(), "devices": n, "num_envs": E * n, "steps_per_s": r["steps_per_s"],
+           "times": r["times"], "compile_s": r["compile_s"]}
+    return {"suite": "devices", "mode": "one group", "rows": [row]}
 
 
 def bench_processes(args) -> dict:
