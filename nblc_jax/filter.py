@@ -168,7 +168,7 @@ def cbf_project(
             if lyap_condition is None:
                 a, _, feasible = project_halfspace_box(a_given, gb, -b0, a_low, a_high)
             else:
-                r, q = _unit_halfspace(*linearize_condition(lyap_condition, a))
+                r, q = _lyapunov_halfspace(lyap_condition, a)
                 a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high, gb, -b0)
             return a, feasible, gb
 
@@ -177,12 +177,8 @@ def cbf_project(
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
 
-    info = _info(a, a_nom, feasible, barrier_condition(a))
-    info["barrier_value"] = h_s
-    info["lyapunov_slack"] = (
-        jnp.maximum(0.0, lyap_condition(a)) if lyap_condition is not None else jnp.zeros(())
-    )
-    return a, info
+    slack = jnp.maximum(0.0, lyap_condition(a)) if lyap_condition is not None else jnp.zeros(())
+    return a, _info(a, a_nom, feasible, barrier_condition(a), h_s, slack)
 
 
 def clf_project(
@@ -217,7 +213,7 @@ def clf_project(
     cond = _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step, dt)
 
     def round_at(a):
-        r, q = _unit_halfspace(*linearize_condition(cond, a))
+        r, q = _lyapunov_halfspace(cond, a)
         if slack_penalty is None:
             a, _, feasible = project_halfspace_box(a_given, -q, r, a_low, a_high)
         else:
@@ -225,10 +221,7 @@ def clf_project(
         return a, feasible, q
 
     a, feasible, _ = _rounds(round_at, a_nom, iters)
-    info = _info(a, a_nom, feasible, jnp.zeros(()))
-    info["barrier_value"] = jnp.zeros(())
-    info["lyapunov_slack"] = jnp.maximum(0.0, cond(a))
-    return a, info
+    return a, _info(a, a_nom, feasible, jnp.zeros(()), jnp.zeros(()), jnp.maximum(0.0, cond(a)))
 
 
 def step_project(
@@ -299,10 +292,7 @@ def step_project(
     feasible = jnp.any(ok)
     pick = jnp.where(feasible, jnp.argmin(jnp.where(ok, dist, jnp.inf)), jnp.argmax(c))
     a = candidates[pick]
-    info = _info(a, a_nom, feasible, c[pick])
-    info["barrier_value"] = h_x
-    info["lyapunov_slack"] = jnp.zeros(())
-    return a, info
+    return a, _info(a, a_nom, feasible, c[pick], h_x, jnp.zeros(()))
 
 
 def _rounds(round_at, a0: Array, iters: int):
@@ -359,6 +349,12 @@ def _unit_halfspace(r: Array, q: Array) -> tuple[Array, Array]:
     return r * scale, q * scale
 
 
+def _lyapunov_halfspace(cond: Callable[[Array], Array], a: Array) -> tuple[Array, Array]:
+    """The Lyapunov condition cond(a) <= 0 linearised at a, as r + q . a <= 0 with |q| = 1 (its
+    value a violation in action units): one round of `cbf_project` and `clf_project`."""
+    return _unit_halfspace(*linearize_condition(cond, a))
+
+
 def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step=None, dt=None):
     """a -> (rate of V under a) + c |goal_mask * (s - s_goal)|^2."""
     mask = jnp.ones_like(s) if goal_mask is None else goal_mask
@@ -367,7 +363,10 @@ def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step=None, dt=None
     return lambda a: vdot(a) + c * err2
 
 
-INFO_KEYS = ("intervened", "feasible", "correction", "barrier_margin", "barrier_value", "lyapunov_slack")
+# The filters' info, scalars per state. The trainer keeps ROLLOUT_KEYS of every step
+# (`rollout.Action.filter_info`): what the totals count, and the margin at the executed action.
+ROLLOUT_KEYS = ("intervened", "feasible", "correction", "barrier_margin")
+INFO_KEYS = ROLLOUT_KEYS + ("barrier_value", "lyapunov_slack")
 
 
 def unfiltered_info() -> dict[str, Array]:
@@ -375,11 +374,14 @@ def unfiltered_info() -> dict[str, Array]:
     return {k: jnp.zeros(()) for k in INFO_KEYS} | {"feasible": jnp.ones(())}
 
 
-def _info(a, a_nom, feasible, margin) -> dict[str, Array]:
+def _info(a, a_nom, feasible, margin, barrier_value, lyapunov_slack) -> dict[str, Array]:
+    """A filter's info (INFO_KEYS) for the action a it returns in place of the clipped a_nom."""
     correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
     return {
         "intervened": (correction > 1e-6).astype(jnp.float32),
         "feasible": jnp.asarray(feasible, jnp.float32),
         "correction": correction,
         "barrier_margin": margin,
+        "barrier_value": barrier_value,
+        "lyapunov_slack": lyapunov_slack,
     }
