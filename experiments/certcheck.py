@@ -33,6 +33,7 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
 
     from nblc_jax import sharding
     from nblc_jax.certificates import make_certificates
+    from nblc_jax.param_keys import BARRIER
     from nblc_jax.trainer import SEED_AXES, make_trainer
     from nblc_jax.xla_options import jit
 
@@ -51,7 +52,7 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
         frac = lambda mask: jnp.sum(positive * mask) / jnp.maximum(jnp.sum(mask), 1.0)  # noqa: E731
         return frac(safe), frac(unsafe)
 
-    certified, false_safe = jax.device_get(rates(ts.params["barrier"]))
+    certified, false_safe = jax.device_get(rates(ts.params[BARRIER]))
     redraws = jax.device_get(ts.totals.barrier_redraws)
     return [
         {"certified": float(c), "false_safe": float(f), "redraws": int(r)}

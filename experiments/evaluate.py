@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nblc_jax.param_keys import BARRIER, LYAPUNOV
+
 
 def trajectories(trainer, env, inner, ts, key, n: int, length: int):
     """n deterministic episodes: states (length, n, n_state) of the `inner` env (the one behind
@@ -55,16 +57,16 @@ def draw(path, env, trainer, certs, ts, traj, title, barrier=None):
     true = np.asarray(jax.vmap(lambda xy: env.constraint(env.planar_state(xy)))(grid)).reshape(X.shape)
     ax.contour(X, Y, true, levels=[0.0], colors="tab:red", linewidths=1.5)
     handles = [plt.Line2D([], [], color="tab:red", label="true boundary d = 0")]
-    if "barrier" in ts.params:
+    if BARRIER in ts.params:
         for speed, style in ((0.0, "-"), (1.5, "--")):
-            h = barrier if barrier is not None else certs.barrier(ts.params["barrier"])
+            h = barrier if barrier is not None else certs.barrier(ts.params[BARRIER])
             H = np.asarray(jax.vmap(lambda xy: h(env.planar_state(xy, speed=speed)))(grid)).reshape(X.shape)
             ax.contour(X, Y, H, levels=[0.0], colors="tab:blue", linestyles=style, linewidths=1.2)
             handles.append(plt.Line2D([], [], color="tab:blue", ls=style,
                                       label=f"learned h = 0, speed {speed} heading pi/4"))
-    if "lyapunov" in ts.params and certs is not None:
+    if LYAPUNOV in ts.params and certs is not None:
         goal = env.goal_state(env.reset(jax.random.PRNGKey(0)))
-        V = certs.lyapunov(ts.params["lyapunov"], goal)
+        V = certs.lyapunov(ts.params[LYAPUNOV], goal)
         Vg = np.asarray(jax.vmap(lambda xy: V(env.planar_state(xy)))(grid)).reshape(X.shape)
         ax.contour(X, Y, Vg, levels=np.quantile(Vg, [0.05, 0.15, 0.3, 0.5, 0.7]), colors="tab:gray",
                    linewidths=0.6, alpha=0.7)
@@ -133,13 +135,13 @@ def main(argv=None) -> int:
         one = jax.tree.map(lambda x: x[args.seed], ts.replace(iteration=None)).replace(iteration=ts.iteration)
         traj = trajectories(trainer, env, inner, one, jax.random.PRNGKey(7), 12, config.episode_length)
         certs, barrier = None, None
-        if cert_source(config, env) == "experience" and "barrier" in one.params:
+        if cert_source(config, env) == "experience" and BARRIER in one.params:
             # h sees observations: draw it at the planar states, goal at its nominal place
             xc = make_experience_certificates(env, config)
-            h_o = xc.barrier(one.params["barrier"], one.cert_buffers.stats)
+            h_o = xc.barrier(one.params[BARRIER], one.cert_buffers.stats)
             goal = inner.reset(jax.random.PRNGKey(0)).info["goal"]
             barrier = lambda s: h_o(inner.observation_at(s, goal))  # noqa: E731
-        elif "barrier" in one.params or "lyapunov" in one.params:
+        elif BARRIER in one.params or LYAPUNOV in one.params:
             certs = make_certificates(env, config)
         path = args.out or os.path.join(args.run_dir, "evaluation.png")
         draw(path, inner, trainer, certs, one, traj, f"{meta['env']} / {config.algo}"

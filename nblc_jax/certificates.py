@@ -59,6 +59,7 @@ from flax import struct
 
 from nblc_jax.filter import best_barrier_rate, condition_in_action
 from nblc_jax.networks import MLP
+from nblc_jax.param_keys import BARRIER, LYAPUNOV
 from nblc_jax.protocol import EnvProtocol
 from nblc_jax.safety_layer import motion_model
 
@@ -255,8 +256,8 @@ def make_certificates(env, config) -> Certificates:
         kb, kl = jax.random.split(key)
         f = features(jnp.zeros(n))
         return {
-            "barrier": barrier_net.init(kb, b_features(jnp.zeros(n))),
-            "lyapunov": phi_net.init(kl, jnp.concatenate([f, f])),
+            BARRIER: barrier_net.init(kb, b_features(jnp.zeros(n))),
+            LYAPUNOV: phi_net.init(kl, jnp.concatenate([f, f])),
         }
 
     def barrier(params):

@@ -2,8 +2,9 @@
 
 `make_action_filter(config, env, certs)` returns None for algorithms without a filter, else
 filter(params, s, a_nom, s_goal, lyap_on) -> (a_exec, info) on one env (callers vmap), where
-params are the trainer's network parameters (the learned certificates live under "barrier" and
-"lyapunov") and lyap_on (0 or 1) is whether a soft Lyapunov term is past its warm-up.
+params are the trainer's network parameters (the learned certificates live under
+`param_keys.BARRIER` and `LYAPUNOV`) and lyap_on (0 or 1) is whether a soft Lyapunov term is past
+its warm-up.
 
 `oracle_barrier(env, alpha1)` is the analytic barrier of `cbf_ppo`: the env's constraint d(s)
 itself when its relative degree is 1, and the high-order CBF
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 
 from nblc_jax.config import MOTIONS
 from nblc_jax.filter import cbf_project, clf_project, condition_in_action, step_project, unfiltered_info
+from nblc_jax.param_keys import BARRIER, LYAPUNOV
 from nblc_jax.protocol import EnvProtocol
 
 
@@ -87,7 +89,7 @@ def make_action_filter(config, env, certs, spec=None):
         )
 
     def filtered(params, s, a_nom, s_goal, with_lyapunov):
-        V = certs.lyapunov(params["lyapunov"], s_goal) if with_lyapunov else None
+        V = certs.lyapunov(params[LYAPUNOV], s_goal) if with_lyapunov else None
         penalty = config.lyap_slack_penalty
         if spec.barrier is None:
             if V is None:
@@ -98,7 +100,7 @@ def make_action_filter(config, env, certs, spec=None):
                 a_high=high, goal_mask=goal_mask, slack_penalty=penalty, iters=motion["iters"],
                 step=motion["step"], dt=motion["dt"],
             )
-        h = oracle if oracle is not None else certs.barrier(params["barrier"])
+        h = oracle if oracle is not None else certs.barrier(params[BARRIER])
         return cbf_project(
             h, motion["dynamics"], s, a_nom, alpha=config.cbf_alpha, a_low=low, a_high=high,
             V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
