@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from nblc_jax.networks import gaussian_entropy, gaussian_log_prob
+from nblc_jax.param_keys import BARRIER, COST_VALUE, LYAPUNOV, POLICY, VALUE
 
 
 def gae(
@@ -81,14 +82,14 @@ def ppo_loss(
 ) -> Loss:
     """L_PPO = L_clip + value_coef L_V - entropy_coef H on the minibatch `mb`.
 
-    log pi is that of the stored proposal a_raw under params["policy"] (the ratio
+    log pi is that of the stored proposal a_raw under params[POLICY] (the ratio
     rho = exp(log pi - mb["logp"])), observations normalised by `normalize_obs(stats, obs)`.
     With the Lagrangian, the advantage is (A - lambda (A_c - mean A_c)) / (1 + lambda) and the
     cost value's loss is added. clip_eps=None is PPO without its clipping (the ablation);
     `ppo/clip_fraction` still counts |rho - 1| > config.clip_eps.
     """
     obs = normalize_obs(stats, mb["obs"])
-    mean, log_std = policy_net.apply(params["policy"], obs)
+    mean, log_std = policy_net.apply(params[POLICY], obs)
     logp = gaussian_log_prob(mb["a_raw"], mean, log_std)
     adv = mb["adv"]
     if config.normalize_advantage:
@@ -97,7 +98,7 @@ def ppo_loss(
         adv_c = mb["adv_c"] - jnp.mean(mb["adv_c"])
         adv = (adv - lagrange_value * adv_c) / (1.0 + lagrange_value)
     l_pi = clipped_surrogate(logp, mb["logp"], adv, clip_eps)
-    l_v = value_loss(value_net.apply(params["value"], obs), mb["target"])
+    l_v = value_loss(value_net.apply(params[VALUE], obs), mb["target"])
     entropy = gaussian_entropy(log_std)
     total = l_pi + config.value_coef * l_v - config.entropy_coef * entropy
     ratio = jnp.exp(logp - mb["logp"])
@@ -109,7 +110,7 @@ def ppo_loss(
         "ppo/clip_fraction": jnp.mean((jnp.abs(ratio - 1.0) > config.clip_eps).astype(jnp.float32)),
     }
     if lagrangian:
-        l_vc = value_loss(value_net.apply(params["cost_value"], obs), mb["target_c"])
+        l_vc = value_loss(value_net.apply(params[COST_VALUE], obs), mb["target_c"])
         total = total + config.value_coef * l_vc
         metrics["ppo/cost_value_loss"] = l_vc
     return total, metrics
@@ -136,3 +137,24 @@ def joint_loss(
         total = total + lambda_l * l_l
         metrics.update(mb_metrics, **{"lyapunov/loss": l_l})
     return total, metrics
+
+
+# The certificate terms of `joint_loss`, bound by `parts.build_parts` to their certificates. The
+# model-labelled terms read the first `rows` transitions of the (shuffled) minibatch.
+def model_barrier_term(params: dict, mb: dict, cert_batch, *, certs, rows: int) -> Loss:
+    """L_CBF of the model-labelled barrier: cert_batch = (states (B, n), clearance labels (B,))
+    from its buffers, and the minibatch's first `rows` transitions (s, a_exec)."""
+    return certs.barrier_loss(params[BARRIER], *cert_batch, mb["s"][:rows], mb["a_exec"][:rows])
+
+
+def experience_barrier_term(params: dict, mb: dict, cert_batch, *, xcerts) -> Loss:
+    """L_CBF of the experience-labelled barrier on cert_batch = (its input statistics, a batch
+    of its replayed transitions); the minibatch is not used."""
+    return xcerts.barrier_loss(params[BARRIER], *cert_batch)
+
+
+def lyapunov_term(params: dict, mb: dict, *, certs, rows: int) -> Loss:
+    """L_Lyap on the minibatch's first `rows` transitions (s, s_next, s_goal), all weighted 1."""
+    return certs.lyapunov_loss(
+        params[LYAPUNOV], mb["s"][:rows], mb["s_next"][:rows], mb["s_goal"][:rows], jnp.ones(rows),
+    )

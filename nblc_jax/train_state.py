@@ -1,0 +1,104 @@
+"""The trainer's state as explicit pytrees: `TrainState` and the pieces it carries.
+
+Every leaf of a TrainState is per seed (a leading seed axis once vmapped, `SEED_AXES`) except
+the iteration counter. Leading shape (E,) means one entry per parallel env of a seed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+from flax import struct
+
+from nblc_jax.certificates import CertBuffers
+from nblc_jax.experience import ExperienceBuffers
+from nblc_jax.normalizer import RunningStats
+
+Array = jax.Array
+
+
+@struct.dataclass
+class EnvCarry:
+    """The batched env state plus per-episode bookkeeping, all of leading shape (E,)."""
+
+    state: State
+    steps: Array  # int32, steps taken in the current episode
+    ep_return: Array  # env reward so far
+    ep_cost: Array  # cost so far
+
+
+@struct.dataclass
+class Totals:
+    """Counters over all of training (per seed); the host differences them between chunks."""
+
+    env_steps: Array
+    cost_steps: Array  # env steps with cost > 0
+    episodes: Array  # completed episodes
+    return_sum: Array  # sum of the returns of completed episodes
+    episode_cost_sum: Array
+    reached: Array  # completed episodes that reached the goal
+    interventions: Array
+    infeasible: Array
+    correction_sum: Array
+    barrier_redraws: Array  # dead pretrained barriers drawn again at init (`MAX_REDRAWS`)
+
+    @classmethod
+    def zeros(cls, barrier_redraws: Array) -> "Totals":
+        """The counters before training, with the redraws that init made."""
+        zeros_f, zeros_i = jnp.zeros(()), jnp.zeros((), jnp.int32)
+        return cls(
+            env_steps=zeros_i, cost_steps=zeros_i, episodes=zeros_i, return_sum=zeros_f,
+            episode_cost_sum=zeros_f, reached=zeros_i, interventions=zeros_i,
+            infeasible=zeros_i, correction_sum=zeros_f, barrier_redraws=barrier_redraws,
+        )
+
+
+@struct.dataclass
+class Best:
+    """The parameters of a seed's best evaluation so far (`metrics.better_evaluation`), with
+    that evaluation's mean return and episode cost and the env steps at which it was taken.
+
+    `filter_view` is the part of the certificate buffers the filter reads (the experience
+    barrier's input statistics and whether it is armed; None for the model-labelled one)."""
+
+    params: dict[str, Any]
+    obs_stats: RunningStats
+    filter_view: Any
+    ret: Array
+    cost: Array
+    env_steps: Array
+
+
+@struct.dataclass
+class LagrangeState:
+    value: Array  # lambda >= 0
+    opt_state: Any
+    episode_cost: Array  # latest estimate of the expected episode cost
+
+
+@struct.dataclass
+class TrainState:
+    params: dict[str, Any]  # one network under each `param_keys` key
+    opt_state: Any  # {"ppo": ..., "cert": ...} (`optimisers.init_opt`)
+    obs_stats: RunningStats
+    env: EnvCarry
+    cert_buffers: CertBuffers | ExperienceBuffers | None  # the learned barrier's training data
+    lagrange: LagrangeState | None
+    key: Array
+    iteration: Array
+    totals: Totals
+    loss_metrics: dict[str, Array]
+    best: Best | None  # with config.keep_best
+
+
+# How a TrainState is vmapped over seeds (`sharding.seed_vmap(..., in_axes=..., out_axes=...)`):
+# every leaf carries the seed axis except the iteration counter, which all seeds share. Kept
+# unbatched, the counter leaves `lax.cond` on it (the soft Lyapunov warm-up in the filter) a real
+# branch in the seed-vmapped program; batched, vmap would turn it into a select running both.
+SEED_AXES = TrainState(
+    params=0, opt_state=0, obs_stats=0, env=0, cert_buffers=0, lagrange=0, key=0,
+    iteration=None, totals=0, loss_metrics=0, best=0,
+)
