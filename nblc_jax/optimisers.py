@@ -28,8 +28,8 @@ class Optimisers(NamedTuple):
 def clipped_adam(names, max_norm: float, lr, eps: float) -> optax.GradientTransformation:
     """Adam on a dict of networks, each network's gradient clipped to global norm `max_norm` on
     its own."""
-    labels = lambda params: {k: k for k in params}  # noqa: E731
-    clip = optax.multi_transform({k: optax.clip_by_global_norm(max_norm) for k in names}, labels)
+    labels = lambda params: {name: name for name in params}  # noqa: E731
+    clip = optax.multi_transform({name: optax.clip_by_global_norm(max_norm) for name in names}, labels)
     return optax.chain(clip, optax.adam(lr, eps=eps))
 
 
@@ -51,8 +51,8 @@ def make_optimisers(config: Config) -> Optimisers:
 
 def split_params(params: Params) -> tuple[Params, Params]:
     """(PPO's networks, the certificates') of a parameter (or gradient) dict."""
-    ppo = {k: v for k, v in params.items() if k not in CERT_KEYS}
-    return ppo, {k: v for k, v in params.items() if k in CERT_KEYS}
+    ppo = {name: v for name, v in params.items() if name not in CERT_KEYS}
+    return ppo, {name: v for name, v in params.items() if name in CERT_KEYS}
 
 
 def init_opt(opts: Optimisers, params: Params) -> dict[str, Any]:

@@ -23,8 +23,8 @@ def warm_start(parts: Parts, bufs: CertBuffers, env_state, key: Array) -> CertBu
     that the pretraining sees the region training starts in, not only the uniform domain."""
     E, m = parts.config.num_envs, parts.env.action_size
 
-    def random_step(state, k):
-        a = jax.random.uniform(k, (E, m), minval=-1.0, maxval=1.0)
+    def random_step(state, k_step):
+        a = jax.random.uniform(k_step, (E, m), minval=-1.0, maxval=1.0)
         nxt = jax.vmap(parts.env.step)(state, a)
         return nxt, observe(parts, nxt)
 
@@ -50,9 +50,9 @@ def pretrain_certificates(parts: Parts, params, key: Array, bufs: CertBuffers):
         return params
     tx = optax.adam(config.cert_lr)
 
-    def pretrain_step(carry, k):
+    def pretrain_step(carry, k_batch):
         p, opt = carry
-        batch = certs.sample_batch(k, bufs, config.cert_warm_start > 0)
+        batch = certs.sample_batch(k_batch, bufs, config.cert_warm_start > 0)
         grads = jax.grad(lambda p: certs.barrier_loss(p, *batch)[0])(p)
         updates, opt = tx.update(grads, opt, p)
         return (optax.apply_updates(p, updates), opt), None

@@ -115,7 +115,7 @@ def act(parts: Parts, params, stats, state: State, key: Array | None, iteration=
         a_exec, info = jax.vmap(parts.action_filter, in_axes=(None, 0, 0, 0, None))(
             params, s, a_nom, s_goal, on
         )
-    return Action(a_raw, logp, a_nom, a_exec, {k: info[k] for k in ROLLOUT_KEYS}, s, s_goal)
+    return Action(a_raw, logp, a_nom, a_exec, {name: info[name] for name in ROLLOUT_KEYS}, s, s_goal)
 
 
 def env_step(parts: Parts, ts: TrainState, state: State, key: Array | None) -> EnvStep:
@@ -205,8 +205,8 @@ def collect(parts: Parts, ts: TrainState, key: Array) -> tuple[EnvCarry, Transit
     k_reset, k_steps = jax.random.split(key)
     fresh = parts.shard(jax.vmap(parts.env.reset)(jax.random.split(k_reset, E)), E)
 
-    def rollout_step(carry: EnvCarry, k):
-        st = env_step(parts, ts, carry.state, k)
+    def rollout_step(carry: EnvCarry, k_step):
+        st = env_step(parts, ts, carry.state, k_step)
         new, tr = advance(carry, st, observe(parts, st.next_state), fresh,
                           episode_length=config.episode_length,
                           correction_penalty=config.correction_penalty, keep_env_state=parts.experience)
@@ -243,7 +243,7 @@ def evaluate(parts: Parts, ts: TrainState, key: Array, num_episodes: int | None 
     n = config.num_eval_envs if num_episodes is None else num_episodes
     state = parts.shard(jax.vmap(parts.env.reset)(jax.random.split(key, n)), n)
     zeros = jnp.zeros(n)
-    acc0 = {k: zeros for k in EVAL_KEYS}
+    acc0 = {name: zeros for name in EVAL_KEYS}
 
     def eval_step(carry, _):
         state, active, acc = carry

@@ -122,9 +122,9 @@ def barrier_steps(parts: Parts, params, opt_state, bufs, key: Array):
     if not config.cert_extra_steps:
         return params, opt_state
 
-    def barrier_step(carry, k):
+    def barrier_step(carry, k_batch):
         params, opt_state = carry
-        batch = xcerts.sample_batch(k, bufs)
+        batch = xcerts.sample_batch(k_batch, bufs)
 
         def loss(cert):
             return xcerts.barrier_loss(cert[BARRIER], bufs.stats, batch)[0]
@@ -140,15 +140,15 @@ def barrier_steps(parts: Parts, params, opt_state, bufs, key: Array):
 def minibatch_step(parts: Parts, obs_stats, bufs, lagrange_value: Array, with_certs: bool, carry, xs):
     """One gradient step on a minibatch: of the joint loss (its certificate batch drawn from
     `bufs` with the step's key) where `with_certs`, else of L_PPO alone, the certificates and
-    their optimiser state left as they are. carry = (params, opt_state), xs = (mb, key)."""
+    their optimiser state left as they are. carry = (params, opt_state), xs = (mb, key of its certificate batch)."""
     params, opt_state = carry
-    mb, k = xs
+    mb, k_batch = xs
     if with_certs:
         loss = parts.joint_loss
         if parts.experience:
-            cert_batch = (bufs.stats, parts.xcerts.sample_batch(k, bufs))
+            cert_batch = (bufs.stats, parts.xcerts.sample_batch(k_batch, bufs))
         else:
-            cert_batch = parts.certs.sample_batch(k, bufs) if parts.spec.learns_barrier else None
+            cert_batch = parts.certs.sample_batch(k_batch, bufs) if parts.spec.learns_barrier else None
         args = (params, obs_stats, mb, cert_batch, lagrange_value)
     else:
         loss = parts.ppo_loss
@@ -191,7 +191,7 @@ def update_epochs(parts: Parts, ts: TrainState, flat: Batch, perms: Array, k_mb:
         carry, metrics = passes(True, carry, (perms[:n_cert], k_mb[:n_cert]))
     if config.num_epochs > n_cert:
         carry, ppo_metrics = passes(False, carry, (perms[n_cert:], k_mb[n_cert:]))
-        metrics = {**ppo_metrics, **{k: v for k, v in metrics.items() if k not in ppo_metrics}}
+        metrics = {**ppo_metrics, **{name: v for name, v in metrics.items() if name not in ppo_metrics}}
     params, opt_state = carry
     return params, opt_state, jax.tree.map(jnp.mean, metrics)
 

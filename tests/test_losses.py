@@ -152,3 +152,26 @@ def test_joint_loss_adds_the_weighted_certificate_terms():
     np.testing.assert_allclose([g["b"], g["l"]], [0.5 * 4.0, 0.1 * 6.0], rtol=1e-6)
     alone, m = losses.joint_loss(params, None, {}, 4.0, 0.0, ppo=ppo)
     assert float(alone) == 1.0 and set(m) == {"ppo/x"}
+
+
+def test_certificate_terms_read_their_network_and_the_first_rows_of_the_minibatch():
+    """The terms `parts.build_parts` binds into joint_loss: each passes its own network's
+    parameters and (the model-labelled ones) the minibatch's first `rows` transitions."""
+    from nblc_jax.param_keys import BARRIER, LYAPUNOV
+
+    class Certs:  # records what each loss is given
+        def barrier_loss(self, p, *args):
+            return p, args
+
+        lyapunov_loss = barrier_loss
+
+    mb = {name: jnp.arange(10.0) + i for i, name in enumerate(("s", "s_next", "s_goal", "a_exec"))}
+    params = {BARRIER: "h", LYAPUNOV: "V"}
+    p, args = losses.model_barrier_term(params, mb, ("states", "g"), certs=Certs(), rows=3)
+    assert p == "h" and args[:2] == ("states", "g")
+    np.testing.assert_array_equal(args[2], [0, 1, 2])
+    np.testing.assert_array_equal(args[3], [3, 4, 5])
+    p, args = losses.experience_barrier_term(params, mb, ("stats", "batch"), xcerts=Certs())
+    assert p == "h" and args == ("stats", "batch")
+    p, args = losses.lyapunov_term(params, mb, certs=Certs(), rows=4)
+    assert p == "V" and [np.asarray(a).tolist() for a in args] == [[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [1, 1, 1, 1]]
