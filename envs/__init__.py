@@ -263,7 +263,7 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
     Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
     discrete step `integrate` with its `dt`; `motion` (the config field) "continuous" asks for
     the first, "discrete" for the second. A missing `goal_state` is not an error: the
-    Lyapunov parts are then off (`nblc_jax.trainer.effective_spec`) and the run says so.
+    Lyapunov parts are then off (`nblc_jax.parts.effective_spec`) and the run says so.
     """
     if spec.needs_cost and not reports_cost(env):
         raise EnvError(

@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     from nblc_jax.experience import cert_source, make_experience_certificates
     from nblc_jax.checkpoint import Checkpointer
     from nblc_jax.config import Config, ConfigError, load_json_object
-    from nblc_jax.protocol import reports_goal
+    from nblc_jax.protocol import EnvProtocol, reports_goal
     from nblc_jax.trainer import SEED_AXES, make_trainer
     from nblc_jax.xla_options import jit
 
@@ -131,7 +131,9 @@ def main(argv=None) -> int:
     summary = M.eval_summary(ev, reports_goal(env))
     print(json.dumps({"checkpoint": int(extra["eval_index"]), "seeds": int(meta["seeds"]),
                       **({"selected_env_steps": chosen} if chosen is not None else {}), **summary}, indent=2))
-    if all(hasattr(inner, a) for a in ("draw_layout", "planar_state", "cert_state", "constraint")):
+    pieces = EnvProtocol.of(inner)
+    drawable = hasattr(inner, "draw_layout") and hasattr(inner, "planar_state")  # the picture's own members
+    if drawable and pieces.cert_state is not None and pieces.constraint is not None:
         one = jax.tree.map(lambda x: x[args.seed], ts.replace(iteration=None)).replace(iteration=ts.iteration)
         traj = trajectories(trainer, env, inner, one, jax.random.PRNGKey(7), 12, config.episode_length)
         certs, barrier = None, None

@@ -1,5 +1,6 @@
 """PPO's advantage estimator and losses, on time-major arrays [T, ...] (callers vmap or broadcast),
-and the trainer's losses (`ppo_loss`, `joint_loss`: paper Eq. 7) as pure functions.
+and the trainer's losses (`ppo_loss`, `joint_loss`: paper Eq. 7, with its certificate terms) as
+pure functions.
 
 Names follow rlax: r_t, v_t (value of s_t), v_tp1 (value of the true next state s_{t+1}, before
 any auto-reset), term_t (episode terminated at t+1), done_t (terminated or truncated at t+1).
@@ -69,8 +70,8 @@ def normalize_advantages(adv: jax.Array) -> jax.Array:
 
 
 # ---------------------------------------------------------------------------- the trainer's losses
-# Pure functions of (parameters, minibatch); `make_trainer` binds the keyword-only arguments (the
-# networks and hyperparameters) with functools.partial. A minibatch `mb` is a dict of arrays of
+# Pure functions of (parameters, minibatch); `parts.build_parts` binds the keyword-only arguments
+# (the networks and hyperparameters) with functools.partial. A minibatch `mb` is a dict of arrays of
 # leading shape (B,): obs (B, o), a_raw (B, m), logp, adv, target, and with the Lagrangian adv_c
 # and target_c; with certificates also s, s_next, s_goal (B, n) and a_exec (B, m).
 Loss = tuple[jax.Array, dict[str, jax.Array]]  # (scalar loss, metrics)

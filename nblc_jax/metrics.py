@@ -64,7 +64,7 @@ def better_evaluation(ret, cost, best_ret, best_cost, cost_limit: float | None =
 def train_summary(totals: Any) -> dict[str, Any]:
     """Training-time rates over all env steps of all seeds, from cumulative counters.
 
-    `totals` has the fields of `nblc_jax.trainer.Totals`, each of shape (seeds,) or scalar.
+    `totals` has the fields of `nblc_jax.train_state.Totals`, each of shape (seeds,) or scalar.
     """
     steps = max(_f(np.sum(totals.env_steps)), 1.0)
     episodes = max(_f(np.sum(totals.episodes)), 1.0)
