@@ -91,24 +91,27 @@ class ProbeOutcome(NamedTuple):
     hits: Any  # the J states at which each probe first met a cost (a pytree; where escapes = 0)
 
 
-def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None) -> ProbeOutcome:
+def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
+                   track_hits: bool = False) -> ProbeOutcome:
     """Each probe action held for `horizon` steps of the env from state x, through `step`; with
     `policy` (one env state -> action), one more probe that acts by it at every step: a feedback
     probe, which can hold an unstable system (no constant action balances a pole) and follows the
     path the policy means to take. J = len(probes) (+ 1 with a policy); x is not changed.
+    `hits` is None unless `track_hits`, which costs a select over the whole state per step.
     """
     def run(action):
         def body(carry, _):
             state, hit, over, hit_state = carry
             state = step(state, action(state))
             new_hit = (state_cost(state) > 0) & ~over & ~hit
-            hit_state = jax.tree.map(lambda a, b: jnp.where(new_hit, a, b), state, hit_state)
+            if track_hits:
+                hit_state = jax.tree.map(lambda a, b: jnp.where(new_hit, a, b), state, hit_state)
             over = over | (state.done > 0)
             return (state, hit | new_hit, over, hit_state), None
 
         first = step(x, action(x))
         hit0 = state_cost(first) > 0
-        carry = (first, hit0, first.done > 0, first)
+        carry = (first, hit0, first.done > 0, first if track_hits else None)
         (end, hit, _, hits), _ = jax.lax.scan(body, carry, None, length=horizon - 1)
         return ProbeOutcome(observe(first), 1.0 - hit.astype(jnp.float32), end, hits)
 
@@ -278,7 +281,8 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         """(o(step(x, a_j)) (J, n), escapes_j (J,), end states) of the probes; the step is pure:
         x is untouched."""
         policy = policy if config.feedback_probe else None
-        return probe_rollouts(env.step, observe, x, probes, config.label_horizon, policy)
+        return probe_rollouts(env.step, observe, x, probes, config.label_horizon, policy,
+                              track_hits=config.probe_hits)
 
     def unvisited_rows(x, policy, arrived_safe=1.0):
         """Labelled rows at k states x the rollouts never visited, each labelled by its own
@@ -312,7 +316,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         arrived_safe = (state_cost(x_next) <= 0).astype(jnp.float32)
         return unvisited_rows(x_next, policy, arrived_safe), changed[idx].astype(jnp.float32)
 
-    def probe_hit_rows(key, groups, k):
+    def probe_hit_rows(key, groups, k, policy):
         """Up to k of the states where a probe first met a cost (random among them), as unsafe
         rows with their own one-step probe look-ahead: the simulator's costs, which the rollouts
         have not paid. Returns (rows, mask (k,))."""
@@ -373,7 +377,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
             any_ = transition_replay_add(any_, frontier, changed)
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
         if config.probe_hits:
-            hit_rows, hit = probe_hit_rows(k_hits, (danger_hits, any_hits), n_explore)
+            hit_rows, hit = probe_hit_rows(k_hits, (danger_hits, any_hits), n_explore, policy)
             danger = transition_replay_add(danger, hit_rows, hit)
             seen = seen + jnp.sum(hit)
         stats = update_stats(bufs.stats, flat["s"])

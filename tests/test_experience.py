@@ -65,7 +65,7 @@ def test_the_feedback_probe_certifies_what_no_constant_action_can():
     x0 = State(None, jnp.array([0.5]), jnp.zeros(()), jnp.zeros(()), {}, {"cost": jnp.zeros(())})
     probes = jnp.array([[-1.0], [0.0], [1.0]])
     policy = lambda state: jnp.clip(-2.0 * state.obs, -1.0, 1.0)  # noqa: E731
-    run = jax.jit(lambda x: probe_rollouts(step, lambda s: s.obs, x, probes, 20, policy))
+    run = jax.jit(lambda x: probe_rollouts(step, lambda s: s.obs, x, probes, 20, policy, track_hits=True))
     first, escapes, ends, hits = run(x0)
     np.testing.assert_array_equal(escapes, [0, 0, 0, 1])
     np.testing.assert_allclose(first[:, 0], [0.45, 0.55, 0.65, 0.45], rtol=1e-6)
@@ -287,3 +287,8 @@ def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
     rows = np.asarray(on.any.obs[20:24])
     assert all(np.min(np.abs(np.asarray(succ) - r).sum(-1)) < 1e-6 for r in rows)
     np.testing.assert_array_equal(on.any.obs[:20], off.any.obs[:20])  # the rest as without
+    # with the feedback probe too: the hit rows carry its look-ahead as their J-th probe
+    xc = make_experience_certificates(env, base.replace(probe_hits=True, feedback_probe=True))
+    fb = jax.jit(lambda b, k: xc.update_buffers(b, k, flat, jnp.arange(E), policy=lambda s: -jnp.ones(1)))(
+        xc.init_buffers(states.obs), jax.random.PRNGKey(0))
+    assert fb.danger.probe_obs.shape[1] == on.danger.probe_obs.shape[1] + 1 and int(fb.danger.size) > 0
