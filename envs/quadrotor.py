@@ -57,14 +57,14 @@ OMEGA_MAX = 10.0
 # enough that the braking loop around it settles without ringing, slow enough for DT = 0.05 s.
 BRAKE_GAIN = 10.0
 MAX_TILT = 0.6
+ATT_KP = 144.0
+ATT_KD = 20.0
 # Below CLIMB_FLOOR the backup's velocity target points up, CLIMB_GAIN (CLIMB_FLOOR - z) at most
 # CLIMB_SPEED: a quad that has sunk below the floor climbs back out instead of hovering there
 # (midway up the 0.4 m gap under the disc, so the climb cannot carry it into the disc).
 CLIMB_FLOOR = 0.2
 CLIMB_GAIN = 4.0
 CLIMB_SPEED = 1.0
-ATT_KP = 144.0
-ATT_KD = 20.0
 
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
