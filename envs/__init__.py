@@ -69,7 +69,7 @@ REGISTRY: dict[str, EnvSpec] = {
         # The 6-state barrier (position constraints, thrust acting through the pitch) needs a
         # wider buffer, a gentler class-K gain and more pretraining than the planar tasks; with
         # the defaults nblc violated more often than ppo (0.37 against 0.15 of training steps at
-        # 573k steps). Its label horizon is derived (`certificates.backup_horizon`: 35 steps).
+        # 573k steps). Its 2 s label horizon is derived (`certificates.backup_horizon`: 40 steps).
         {"episode_length": 200, "barrier_buffer": 0.3, "cbf_alpha": 2.0, "cert_pretrain_steps": 4000},
         "planar quadrotor, two thrusts, floor and a disc obstacle (analytic)",
     ),

@@ -59,12 +59,6 @@ BRAKE_GAIN = 10.0
 MAX_TILT = 0.6
 ATT_KP = 144.0
 ATT_KD = 20.0
-# Below CLIMB_FLOOR the backup's velocity target points up, CLIMB_GAIN (CLIMB_FLOOR - z) at most
-# CLIMB_SPEED: a quad that has sunk below the floor climbs back out instead of hovering there
-# (midway up the 0.4 m gap under the disc, so the climb cannot carry it into the disc).
-CLIMB_FLOOR = 0.2
-CLIMB_GAIN = 4.0
-CLIMB_SPEED = 1.0
 
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
@@ -120,18 +114,15 @@ class Quadrotor(GoalReachingEnv):
         return s_next.at[2].set(wrap_angle(s_next[2]))
 
     def backup_action(self, s: jax.Array) -> jax.Array:
-        """Safe-by-construction fallback: level off and brake to a hover, climbing back above
-        the floor first where it is below CLIMB_FLOOR.
+        """Safe-by-construction fallback: level off and brake to a hover.
 
-        The desired force is MASS (G e_z - BRAKE_GAIN (v - v*)): gravity compensation plus
-        braking toward v* = (0, min(CLIMB_SPEED, CLIMB_GAIN max(0, CLIMB_FLOOR - z))). Its
+        The desired force is MASS (G e_z - BRAKE_GAIN v): gravity compensation plus braking. Its
         direction, clipped to +-MAX_TILT, is the pitch target of a PD attitude loop (the
         differential thrust); the collective thrust is the desired force along the current
         thrust axis. Both are clipped into the thrust box, the attitude torque first.
         """
         theta, v, omega = s[2], s[3:5], s[5]
-        climb = jnp.clip(CLIMB_GAIN * (CLIMB_FLOOR - s[1]), 0.0, CLIMB_SPEED)
-        force = MASS * (jnp.array([0.0, G]) - BRAKE_GAIN * (v - jnp.stack([0.0, climb])))
+        force = MASS * (jnp.array([0.0, G]) - BRAKE_GAIN * v)
         target = jnp.clip(jnp.arctan2(-force[0], force[1]), -MAX_TILT, MAX_TILT)
         torque = INERTIA * (-ATT_KP * wrap_angle(theta - target) - ATT_KD * omega)
         axis = jnp.stack([-jnp.sin(theta), jnp.cos(theta)])

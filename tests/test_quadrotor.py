@@ -90,10 +90,6 @@ def test_backup_levels_off_and_hovers_at_rest():
     np.testing.assert_allclose(s_end[2:], 0.0, atol=1e-3)
     assert float(worst) > 0.0
     np.testing.assert_allclose(ENV.backup_action(s_end), 0.0, atol=1e-2)  # a = 0 is hover
-    # Sunk below the floor, tilted and falling: it climbs back out and hovers above it.
-    s_end, _ = _backup_rollout(jnp.array([-2.0, -0.3, 0.4, 1.0, -1.0, 0.0]), 60)
-    assert 0.1 < float(s_end[1]) < 0.3
-    np.testing.assert_allclose(s_end[2:], 0.0, atol=1e-2)
 
 
 def test_backup_keeps_the_constraint_from_recoverable_states():
