@@ -22,6 +22,8 @@ import importlib
 import operator
 from typing import Any, Callable
 
+import nblc_jax  # noqa: F401  (first: it silences mujoco.mjx's import notice)
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, Wrapper

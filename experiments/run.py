@@ -172,18 +172,22 @@ def _is_main() -> bool:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from nblc_jax.config import ConfigError
-    from nblc_jax.multihost import DistributedError, initialize
-
-    try:
+    try:  # the flags first, before jax is imported: a mistyped one is answered at once
         args = build_parser().parse_args(argv)
         if args.heartbeat_timeout is not None and (not args.distributed or args.heartbeat_timeout < 1):
             raise UsageError("--heartbeat-timeout needs --distributed and a value >= 1")
-        if args.distributed:
-            initialize(heartbeat_s=args.heartbeat_timeout)  # before anything touches a device
-    except (UsageError, DistributedError) as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    from nblc_jax.config import ConfigError
+    from nblc_jax.multihost import DistributedError, initialize
+
+    if args.distributed:
+        try:
+            initialize(heartbeat_s=args.heartbeat_timeout)  # before anything touches a device
+        except DistributedError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     import envs  # its modules hold arrays: the backend starts here, after jax.distributed
 
     try:

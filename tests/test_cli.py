@@ -49,6 +49,14 @@ def test_bad_input_gives_one_line_and_exit_code_2(args, message):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
     assert "Traceback" not in out.stderr + out.stdout
+    assert "warp" not in out.stderr + out.stdout  # mujoco.mjx's import notice stays silenced
+
+
+def test_a_mistyped_flag_is_answered_before_jax_is_imported():
+    code = ("import sys\nfrom experiments.run import main\n"
+            "assert main(['--bogus-flag']) == 2\nassert 'jax' not in sys.modules, 'jax imported'\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
 
 
 def test_the_compilation_cache_flags(tmp_path):
