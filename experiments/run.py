@@ -171,32 +171,35 @@ def _is_main() -> bool:
     return jax.process_index() == 0
 
 
+def _usage_error(e: Exception, show: bool = True) -> int:
+    """A user mistake: one line on stderr (where `show`), exit code 2."""
+    if show:
+        print(f"error: {e}", file=sys.stderr)
+    return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:  # the flags first, before jax is imported: a mistyped one is answered at once
         args = build_parser().parse_args(argv)
         if args.heartbeat_timeout is not None and (not args.distributed or args.heartbeat_timeout < 1):
             raise UsageError("--heartbeat-timeout needs --distributed and a value >= 1")
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from nblc_jax.config import ConfigError
+        return _usage_error(e)
     from nblc_jax.multihost import DistributedError, initialize
 
-    if args.distributed:
-        try:
+    try:
+        if args.distributed:
             initialize(heartbeat_s=args.heartbeat_timeout)  # before anything touches a device
-        except DistributedError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+    except DistributedError as e:
+        return _usage_error(e)
     import envs  # its modules hold arrays: the backend starts here, after jax.distributed
+    from nblc_jax.config import ConfigError
 
     try:
         env, config, meta = resolve(args)
         set_up_cache(args)
-    except (UsageError, ConfigError, envs.EnvError) as e:
-        if not args.distributed or _is_main():  # every process meets the same error
-            print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (UsageError, ConfigError, envs.EnvError) as e:  # every process meets the same error
+        return _usage_error(e, show=not args.distributed or _is_main())
     from experiments.runner import Run
 
     return Run(env, config, meta, quiet=args.quiet).execute(resume=bool(args.resume))
