@@ -86,7 +86,7 @@ def run_ours(env, cfg: Config, seed: int) -> dict:
     for _ in range(cfg.num_evals):
         t1 = time.perf_counter()
         ts, m = chunk(ts)
-        returns.append(float(np.mean(jax.device_get(m["eval"]["return"]))))
+        returns.append(float(np.mean(jax.device_get(m.eval["return"]))))
         t_train += time.perf_counter() - t1
     steps = cfg.env_steps_per_seed
     return {"env_steps": steps, "train_s": t_train, "steps_per_s": steps / t_train,

@@ -63,11 +63,11 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
 def main(argv: Sequence[str] | None = None) -> int:
     import experiments  # noqa: F401  (quiet imports)
     import envs
-    from experiments.run import DEFAULT_ALGO, UsageError, _Parser, parse_set
+    from experiments.run import DEFAULT_ALGO, Parser, UsageError, parse_set
     from nblc_jax.certificates import DEAD_BELOW, make_certificates
     from nblc_jax.config import Config, ConfigError
 
-    p = _Parser(prog="python -m experiments.certcheck", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m experiments.certcheck", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
     p.add_argument("--algo", default=DEFAULT_ALGO, help="an algorithm with a learned barrier")
     p.add_argument("--seeds", type=int, default=10)

@@ -13,7 +13,6 @@ band over seeds), and with --ablations fig10_ablation_reward, fig11_ablation_vio
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -166,14 +165,10 @@ def figures(out: str, runs: dict[str, str], ablations: bool) -> list[str]:
     return written
 
 
-def main(argv=None) -> int:
-    from experiments.run import UsageError, add_cache_flags, parse_set, set_up_cache
-    import envs
-    from nblc_jax.algos import ALGOS
-    from nblc_jax.config import Config, ConfigError
-    from nblc_jax.trainer import effective_spec
+def build_parser():
+    from experiments.run import Parser, add_cache_flags
 
-    p = argparse.ArgumentParser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
     p.add_argument("--cost-only", action="store_true", help="hide the env's model (envs.cost_only)")
     p.add_argument("--algos", default="nblc,lyapunov_ppo,ppo")
@@ -186,17 +181,30 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--quiet", action="store_true")
     add_cache_flags(p)
+    return p
+
+
+def main(argv=None) -> int:
+    from experiments.run import UsageError, check_counts, check_out, parse_set, set_up_cache
+
+    try:  # the flags first, before jax is imported
+        args = build_parser().parse_args(argv)
+        check_counts(args, ("seeds", "total_steps", "num_envs"))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import envs
+    from nblc_jax.algos import ALGOS
+    from nblc_jax.config import Config, ConfigError
+    from nblc_jax.trainer import effective_spec
+
     try:
-        args = p.parse_args(argv)
-        set_up_cache(args)
         algos = [a for a in args.algos.split(",") if a]
         if args.ablations:
             algos += [a for a in ABLATIONS if a not in algos]
         unknown = [a for a in algos if a not in ALGOS]
-        if unknown:
-            raise UsageError(f"unknown algo {unknown[0]!r}; choose from: {', '.join(ALGOS)}")
-        if args.seeds < 1:
-            raise UsageError(f"--seeds={args.seeds}: must be >= 1")
+        if unknown or not algos:
+            raise UsageError(f"unknown algo {(unknown or [args.algos])[0]!r}; choose from: {', '.join(ALGOS)}")
         env = envs.make(args.env)
         if args.cost_only:
             env = envs.cost_only(env)
@@ -208,16 +216,15 @@ def main(argv=None) -> int:
         configs = {a: Config.from_dict({**base, "algo": a}) for a in algos}
         for a, c in configs.items():
             envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source, c.motion)
-    except SystemExit as e:  # argparse's own usage errors
-        return int(e.code or 0)
+        out = args.out or os.path.join("runs", f"compare-{args.env.replace(':', '_')}-{time.strftime('%Y%m%d-%H%M%S')}")
+        check_out(out)
+        set_up_cache(args)
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
     from experiments.runner import Run
 
-    out = args.out or os.path.join("runs", f"compare-{args.env.replace(':', '_')}-{time.strftime('%Y%m%d-%H%M%S')}")
-    os.makedirs(out, exist_ok=True)
     t0 = time.perf_counter()
     runs = {}
     for algo, cfg in configs.items():

@@ -1,13 +1,15 @@
 """Kill a training run with SIGKILL at random moments, resume it, compare it with an uninterrupted one.
 
-    python -m experiments.killtrials [--trials=20] [--seed=0] [--out=DIR] [-- RUN ARGS...]
+    python -m experiments.killtrials [--trials=20] [--rename-trials=4] [--seed=0] [--out=DIR] [-- RUN ARGS...]
 
 One reference run of `experiments.run` (default: a tiny two-seed `nblc` unicycle run), then
 `trials` runs of the same command, each killed with SIGKILL (no handler runs): the even trials
 at a moment drawn uniformly over the first 80% of the reference's wall time, compiling afresh
 (`--no-compile-cache`), so that start-up and compilation are hit; the odd ones, with the
 programs in a shared cache, a random 0-1 s after a random row of curves.csv is written, so that
-training chunks, evaluations and checkpoint writes are hit. Each killed run is then resumed
+training chunks, evaluations and checkpoint writes are hit. Then `rename-trials` runs that kill
+themselves at orbax's rename that completes a checkpoint (a random one), just before it and just
+after it in turn: the moment a checkpoint becomes visible. Each killed run is then resumed
 with `--resume` and its `summary.json` (timings aside) and `curves.csv` (wall times aside)
 compared with the reference's. A run that finished before its kill is compared too (the same
 command twice must give the same files). Prints one line per trial and a tally; exit 1 if any
@@ -56,6 +58,11 @@ def curves_without_wall(out):
         return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
 
 
+def _seeds(out) -> int:
+    with open(os.path.join(out, "run.json")) as f:
+        return int(json.load(f)["seeds"])
+
+
 def _rows(out):
     path = os.path.join(out, "curves.csv")
     if not os.path.exists(path):
@@ -74,6 +81,29 @@ def _after_rows(out, rows, delay):
         return bool(first) and t >= first[0] + delay
 
     return when
+
+
+# `experiments.run` with orbax's rename of a finished checkpoint directory wrapped: at the rename
+# of checkpoint argv[1] the process SIGKILLs itself, argv[2] "before" or "after" the rename.
+AT_RENAME = """
+import os, signal, sys
+from orbax.checkpoint._src.path import async_path
+step, when = sys.argv[1], sys.argv[2]
+rename = async_path.rename
+
+async def killing_rename(src, dst):
+    hit = os.path.basename(str(dst)) == step
+    if hit and when == "before":
+        os.kill(os.getpid(), signal.SIGKILL)
+    out = await rename(src, dst)
+    if hit:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+async_path.rename = killing_rename
+from experiments.run import main
+sys.exit(main(sys.argv[3:]))
+"""
 
 
 def _kill_after(proc, when, poll=0.02) -> bool:
@@ -97,6 +127,9 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
     p.add_argument("--out", default=None, help="directory for the runs (default: a temporary one)")
+    p.add_argument("--rename-trials", type=int, default=4,
+                   help="more trials, each killed at the rename that completes a random checkpoint, "
+                        "just before or just after it (alternately)")
     args = p.parse_args(own)
     if any(a.startswith("--out") or a.startswith("--resume") for a in run_args):
         print("error: give the run's arguments without --out or --resume", file=sys.stderr)
@@ -118,10 +151,17 @@ def main(argv=None) -> int:
     def matches(out):
         return summary_without_timings(out) == summary and curves_without_wall(out) == curves
     tally = {"identical": 0, "differ": 0, "resume failed": 0, "finished before the kill": 0}
-    for i in range(args.trials):
+    for i in range(args.trials + args.rename_trials):
         out = os.path.join(root, f"trial{i:02d}")
         cmd = [sys.executable, "-m", "experiments.run", *run_args, f"--out={out}", "--quiet"]
-        if i % 2 == 0:  # a moment of the wall clock: mostly start-up and compilation
+        if i >= args.trials:  # at a checkpoint's completing rename
+            step, when = rng.randint(1, len(curves) // max(1, _seeds(ref)) - 1), ("before", "after")[i % 2]
+            proc = subprocess.Popen([sys.executable, "-c", AT_RENAME, str(step), when, *cmd[3:],
+                                     f"--compile-cache={cache}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            proc.wait()
+            killed = proc.returncode == -signal.SIGKILL
+            where = f"{when} the rename of checkpoint {step}"
+        elif i % 2 == 0:  # a moment of the wall clock: mostly start-up and compilation
             at = rng.uniform(0.0, 0.8 * span)  # the machine's speed drifts: keep the kill inside the run
             proc = subprocess.Popen([*cmd, "--no-compile-cache"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             killed = _kill_after(proc, lambda t: t >= at)
@@ -134,7 +174,7 @@ def main(argv=None) -> int:
             where = f"{delay:.2f} s after curve row {rows}"
         if not killed:
             same = proc.returncode == 0 and matches(out)
-            if i % 2 == 0:
+            if i < args.trials and i % 2 == 0:
                 span = min(span, at)  # a faster machine than the reference's: draw later kills earlier
             outcome = "finished before the kill" if same else "differ"
             print(f"trial {i:2d}: kill {where}: {outcome}", flush=True)

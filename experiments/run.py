@@ -31,13 +31,13 @@ class UsageError(Exception):
     """A user mistake on the command line: reported in one line, exit code 2."""
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # argparse would print usage and exit; we raise instead
         raise UsageError(message)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m experiments.run", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m experiments.run", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle", help="registered name, brax:NAME or module:Factory")
     p.add_argument("--env-kwargs", default=None, help="JSON object of env constructor arguments")
     p.add_argument("--cost-only", action="store_true",
@@ -65,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def add_cache_flags(p: argparse.ArgumentParser) -> None:
+    p = p.add_mutually_exclusive_group()
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="JAX's persistent compilation cache (default $JAX_COMPILATION_CACHE_DIR, "
                         "else ~/.cache/nblc_jax/jax): a second run of the same programs loads them")
@@ -95,11 +96,24 @@ def parse_set(items: Sequence[str], what: str = "--set") -> dict[str, Any]:
         if "=" not in item:
             raise UsageError(f"{what} expects KEY=VALUE, got {item!r}")
         key, raw = item.split("=", 1)
+        if not key.strip():
+            raise UsageError(f"{what} expects KEY=VALUE, got {item!r}")
         try:
             out[key.strip()] = json.loads(raw)
         except json.JSONDecodeError:
             out[key.strip()] = raw
     return out
+
+
+def check_counts(args, names: Sequence[str]) -> None:
+    """The count flags `names` (attributes of args, None where not given) are >= 1, and the
+    base seed is one PRNGKey takes; raises UsageError."""
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name.replace('_', '-')}={value}: must be >= 1")
+    if not 0 <= args.seed < 2**32:
+        raise UsageError(f"--seed={args.seed}: must be in [0, 2**32 - 1]")
 
 
 def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
@@ -127,10 +141,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
             raise UsageError(f"--env-kwargs is not valid JSON: {e.msg}") from None
         if not isinstance(env_kwargs, dict):
             raise UsageError("--env-kwargs must be a JSON object")
-    for name in ("seeds", "total_steps", "num_envs", "checkpoint_every"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            raise UsageError(f"--{name.replace('_', '-')}={value}: must be >= 1")
+    check_counts(args, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
     values: dict[str, Any] = dict(envs.default_overrides(args.env, args.cost_only))
     values["algo"] = DEFAULT_ALGO
     if args.config:
@@ -159,9 +170,23 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     out = args.out or os.path.join(
         "runs", f"{args.env.replace(':', '_').replace('.', '_')}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
+    check_out(out)
     meta = {"env": args.env, "env_kwargs": env_kwargs, "seeds": seeds, "seed": args.seed,
             "out": out, "checkpoint_every": args.checkpoint_every, "cost_only": args.cost_only}
     return env, config, meta
+
+
+def check_out(out: str) -> None:
+    """Makes the run directory (the runner would), so that an unusable --out is a usage error
+    before anything compiles."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot create it ({e.strerror or e})") from None
+    if not os.access(out, os.W_OK):
+        raise UsageError(f"--out {out}: not writable")
 
 
 def _is_main() -> bool:

@@ -30,10 +30,12 @@ import numpy as np
 from nblc_jax import metrics as M
 from nblc_jax import multihost
 from nblc_jax import sharding
-from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer
+from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer, CheckpointWriteError
 from nblc_jax.config import Config
 from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
+from nblc_jax.rollout import EVAL_KEYS
+from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import jit
 
@@ -92,9 +94,14 @@ class Run:
         if not self.main:
             return
         tmp = self._path(name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, self._path(name))
+        try:
+            with open(tmp, "w") as f:
+                json.dump(obj, f, indent=2)
+            os.replace(tmp, self._path(name))
+        except OSError:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
 
     def _log(self, msg: str) -> None:
         if not self.quiet:
@@ -171,11 +178,11 @@ class Run:
     # ------------------------------------------------------------------ rows
     def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
         rows = []
-        delta = M.totals_delta(m["totals"], prev_totals) if prev_totals is not None else None
+        delta = M.totals_delta(m.totals, prev_totals) if prev_totals is not None else None
         for i in range(self.seeds):
-            ev = M.eval_summary(_seed_slice(m["eval"], i), self.has_goal)
+            ev = M.eval_summary(_seed_slice(m.eval, i), self.has_goal)
             row = {
-                "seed": i, "eval_index": index, "env_steps": int(m["totals"].env_steps[i]),
+                "seed": i, "eval_index": index, "env_steps": int(m.totals.env_steps[i]),
                 "wall_s": round(wall, 3), "eval_return_mean": ev["episode_return_mean"],
                 "eval_return_std": ev["episode_return_std"],
                 "eval_violation_rate": ev["violation_rate"],
@@ -224,14 +231,37 @@ class Run:
 
     @staticmethod
     def _check_finite(m, index: int) -> None:
-        bad = [k for k, v in m["loss"].items() if not np.all(np.isfinite(np.asarray(v)))]
-        if not np.all(np.isfinite(np.asarray(m["eval"]["return"]))):
-            bad.append("eval return")
+        """Raises Diverged naming the first seed whose training met a non-finite number (the
+        iteration and the quantities, in the order it met them), else any non-finite
+        evaluation (before any checkpoint of this chunk is written)."""
+        first = np.asarray(m.health.iteration).reshape(-1)
+        for i in np.flatnonzero(first >= 0)[:1]:
+            flags = {k: np.asarray(v).reshape(-1)[i] for k, v in m.health.flags.items()}
+            names = first_non_finite(flags)
+            also = f" (then {', '.join(names[1:4])}{', ...' if len(names) > 4 else ''})" if len(names) > 1 else ""
+            raise Diverged(f"seed {i}: non-finite {names[0]} in iteration {int(first[i]) + 1}{also}, "
+                           f"before evaluation {index}")
+        bad = [k for k in EVAL_KEYS if k in m.eval and not np.all(np.isfinite(np.asarray(m.eval[k])))]
         if bad:
-            raise Diverged(f"non-finite {', '.join(sorted(bad))} at evaluation {index}")
+            raise Diverged(f"non-finite evaluation {', '.join(bad)} at evaluation {index}")
 
     # ------------------------------------------------------------------ main loop
     def execute(self, resume: bool = False) -> int:
+        """Trains, evaluates and writes the run; returns the exit code. A write that fails (a
+        full disk, say) stops the run with one line and exit 1, keeping what was written: the
+        curve rows and the last complete checkpoint, from which --resume continues."""
+        try:
+            return self._execute(resume)
+        except OSError as e:  # CheckpointWriteError included
+            why = str(e) if isinstance(e, CheckpointWriteError) or not e.strerror else e.strerror
+            where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+            then = (f"continue with --resume {self.out}" if os.path.exists(self._path("run.json"))
+                    else "start it again")
+            self._error(f"cannot write the run's files: {why}{where}; what was written before is kept "
+                        f"in {self.out} ({then} once there is room)")
+            return 1
+
+    def _execute(self, resume: bool) -> int:
         cfg, n_chunks = self.config, self.config.num_evals
         os.makedirs(self.out, exist_ok=True)
         if not resume:
@@ -267,7 +297,7 @@ class Run:
                 ts, m = self._chunk(ts, train=False)
                 self._check_finite(m, 0)
                 self._record(m, None, 0, wall_before + time.perf_counter() - t_start, tb)
-                prev = m["totals"]
+                prev = m.totals
             else:
                 prev = multihost.to_host(ts.totals)
             for index in range(start_index + 1, n_chunks + 1):
@@ -278,7 +308,7 @@ class Run:
                 self._check_finite(m, index)
                 wall = wall_before + time.perf_counter() - t_start
                 self._record(m, prev, index, wall, tb, sps=self.seeds * cfg.iters_per_eval * cfg.batch_size / dt)
-                prev = m["totals"]
+                prev = m.totals
                 if index % int(self.meta.get("checkpoint_every", 1)) == 0 or index == n_chunks:
                     ckpt.save(index, ts, {"eval_index": index, "wall_s": wall,
                                           "train_s": self.timings["train_s"]})
@@ -313,7 +343,7 @@ class Run:
     def _record(self, m, prev, index, wall, tb, sps=None) -> None:
         rows = self._rows(m, prev, index, wall)
         self._append_rows(rows)
-        steps = int(np.sum(m["totals"].env_steps))
+        steps = int(np.sum(m.totals.env_steps))
         def mean(k):  # over seeds; None (no goal on this task) stays out of the scalars
             values = [r[k] for r in rows if r.get(k) is not None]
             return float(np.mean(values)) if values else None
@@ -321,7 +351,7 @@ class Run:
         scalars = {f"eval/{k}": mean(k) for k in ("eval_return_mean", "eval_violation_rate", "eval_goal_reach_rate")}
         if prev is not None:
             scalars.update({f"train/{k}": mean(k) for k in ("train_violation_rate", "intervention_rate")})
-            scalars.update({k: float(np.mean(v)) for k, v in m["loss"].items()})
+            scalars.update({k: float(np.mean(v)) for k, v in m.loss.items()})
         tb.scalars({k: v for k, v in scalars.items() if v is not None}, steps)
         if index == 0:
             self._log(f"[{index:>3}/{self.config.num_evals}] before training: eval return "

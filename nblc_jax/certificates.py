@@ -338,9 +338,9 @@ def make_certificates(env, config) -> Certificates:
     def lyapunov_loss(params, s_t, s_tp1, s_goal, valid):
         """Paper Eq. 6 on executed transitions s_t -> s_tp1 (B, n) toward goals s_goal (B, n)."""
 
-        def per_sample(s, s_next, g):
-            V = lyapunov(params, g)
-            err2 = jnp.sum((goal_mask * (s - g)) ** 2)
+        def per_sample(s, s_next, goal):
+            V = lyapunov(params, goal)
+            err2 = jnp.sum((goal_mask * (s - goal)) ** 2)
             return jax.nn.relu(V(s_next) - V(s) + lyap_c * dt * err2)
 
         l_eq6 = _masked_mean(jax.vmap(per_sample)(s_t, s_tp1, s_goal), valid)

@@ -17,7 +17,13 @@ must be one that every process sees (one machine, or a shared file system).
 
 from __future__ import annotations
 
+import logging
 import os
+import re
+import sys
+import tempfile
+import time
+import warnings
 from typing import Any
 
 import jax
@@ -26,6 +32,55 @@ import orbax.checkpoint as ocp
 
 class CheckpointMismatch(ValueError):
     """A checkpoint that does not fit the training state it is restored into."""
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (a full disk, a file size limit, no permission). The
+    checkpoints written before it are intact: orbax finalises a step only once all of it is
+    written, and deletes older steps only after that."""
+
+
+class _HeldStderr:
+    """Holds what is written to file descriptor 2 (Python's and native code's) while a save runs,
+    and writes it out after, unless `drop()`: when a write fails, orbax's and tensorstore's
+    writer threads print a traceback per failed write (some from native threads, past Python's
+    hooks), and the run reports the failure in one line instead."""
+
+    def __enter__(self):
+        sys.stderr.flush()
+        self._file = tempfile.TemporaryFile()
+        self._saved = os.dup(2)
+        os.dup2(self._file.fileno(), 2)
+        self._dropped = False
+        return self
+
+    def drop(self):
+        for name in ("absl", "asyncio"):  # orbax's threads log their failures until they end
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+        # and the writes they never started are reported at exit
+        warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
+        time.sleep(0.5)  # the writer threads of the failed save finish printing into the file
+        self._dropped = True
+
+    def __exit__(self, *exc):
+        sys.stderr.flush()
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        if not self._dropped:
+            self._file.seek(0)
+            os.write(2, self._file.read())
+        self._file.close()
+        return False
+
+
+def _write_failure(e: Exception) -> str:
+    """One line on why orbax's write failed: the OS error where its message carries one."""
+    code = re.search(r"os_error_code='?(\d+)", str(e))
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    if code:
+        return os.strerror(int(code.group(1)))
+    return str(e).splitlines()[0][:160] if str(e) else type(e).__name__
 
 
 def _size(x) -> int:
@@ -49,8 +104,14 @@ class Checkpointer:
         args = {"state": ocp.args.StandardSave(_non_empty(state))}
         if extra is not None:
             args["extra"] = ocp.args.JsonSave(extra)
-        self._manager.save(step, args=ocp.args.Composite(**args))
-        self._manager.wait_until_finished()
+        with _HeldStderr() as held:
+            try:
+                self._manager.save(step, args=ocp.args.Composite(**args))
+                self._manager.wait_until_finished()
+            except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one line
+                held.drop()
+                raise CheckpointWriteError(f"cannot write checkpoint {step} under {self.directory}: "
+                                           f"{_write_failure(e)}") from None
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()

@@ -191,6 +191,9 @@ class Config:
         for name in ("gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction", "arm_accuracy"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")
+        # a std beyond [e^-20, e^5] leaves the float32 Gaussian log-probs (1 / std^2 terms) ill-conditioned
+        if not -20.0 <= self.init_log_std <= 5.0:
+            raise ConfigError(f"init_log_std={self.init_log_std}: must be in [-20, 5]")
         if self.batch_size % self.num_minibatches:
             raise ConfigError(
                 f"num_envs * unroll_length = {self.batch_size} is not divisible by "

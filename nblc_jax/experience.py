@@ -321,8 +321,8 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         rows with their own one-step probe look-ahead: the simulator's costs, which the rollouts
         have not paid. Returns (rows, mask (k,))."""
         hits = jax.tree.map(lambda *v: jnp.concatenate([u.reshape(-1, *u.shape[2:]) for u in v]),
-                            *[g[0] for g in groups])
-        hit = jnp.concatenate([g[1].reshape(-1) for g in groups])
+                            *[group[0] for group in groups])
+        hit = jnp.concatenate([group[1].reshape(-1) for group in groups])
         _, idx = jax.lax.top_k(hit + 0.5 * jax.random.uniform(key, hit.shape), k)
         x = jax.tree.map(lambda v: v[idx], hits)
         probe_obs = jax.vmap(lambda x: jax.vmap(lambda a: observe(env.step(x, a)))(probes))(x)

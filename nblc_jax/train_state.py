@@ -80,6 +80,32 @@ class LagrangeState:
 
 
 @struct.dataclass
+class Health:
+    """Where a seed's training first met a non-finite number: the `iteration` (-1: never) and,
+    for that iteration, which checked quantity was non-finite (`flags`, name -> bool;
+    `trainer.finite_checks` names them; `first_non_finite` lists them in the order they arise)."""
+
+    iteration: Array  # int32
+    flags: dict[str, Array]
+
+    def record(self, iteration: Array, flags: dict[str, Array]) -> "Health":
+        """self, or this iteration's flags where none was raised before and one is now."""
+        first = (self.iteration < 0) & jnp.any(jnp.stack(list(flags.values())))
+        return Health(jnp.where(first, iteration, self.iteration),
+                      jax.tree.map(lambda old, new: jnp.where(first, new, old), self.flags, flags))
+
+
+# The order in which an iteration meets its checked quantities (`trainer.finite_checks`).
+HEALTH_ORDER = ("parameters/", "observation", "reward", "cost", "loss/", "updated parameters/")
+
+
+def first_non_finite(flags: dict[str, Any]) -> list[str]:
+    """The names of the raised flags (host values), in the order the iteration met them."""
+    rank = lambda name: next(i for i, p in enumerate(HEALTH_ORDER) if name.startswith(p))  # noqa: E731
+    return sorted((n for n, v in flags.items() if bool(v)), key=lambda n: (rank(n), n))
+
+
+@struct.dataclass
 class TrainState:
     params: dict[str, Any]  # one network under each `param_keys` key
     opt_state: Any  # {"ppo": ..., "cert": ...} (`optimisers.init_opt`)
@@ -92,6 +118,7 @@ class TrainState:
     totals: Totals
     loss_metrics: dict[str, Array]
     best: Best | None  # with config.keep_best
+    health: Health  # the first non-finite number met, if any
 
 
 # How a TrainState is vmapped over seeds (`sharding.seed_vmap(..., in_axes=..., out_axes=...)`):
@@ -100,5 +127,22 @@ class TrainState:
 # branch in the seed-vmapped program; batched, vmap would turn it into a select running both.
 SEED_AXES = TrainState(
     params=0, opt_state=0, obs_stats=0, env=0, cert_buffers=0, lagrange=0, key=0,
-    iteration=None, totals=0, loss_metrics=0, best=0,
+    iteration=None, totals=0, loss_metrics=0, best=0, health=0,
 )
+
+
+@struct.dataclass
+class ChunkMetrics:
+    """What the trainer reports at each evaluation (`trainer.close_chunk`); `make_train` stacks
+    them over its num_evals + 1 evaluations (a leading axis on every leaf).
+
+    eval: per-episode arrays (N,) keyed by `rollout.EVAL_KEYS` (return, length, cost, ...),
+      which `metrics.eval_summary` reduces; totals: the run's counters at the evaluation;
+      loss: the loss terms of the chunk's last iteration (means over its minibatch steps;
+      zeros before any update);
+      health: where training first met a non-finite number (`Health`)."""
+
+    eval: dict[str, Array]
+    totals: Totals
+    loss: dict[str, Array]
+    health: Health

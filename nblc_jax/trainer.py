@@ -33,7 +33,7 @@ to propose actions the filter need not change.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,13 +48,13 @@ from nblc_jax.param_keys import BARRIER, COST_VALUE, LYAPUNOV, POLICY, VALUE
 from nblc_jax.parts import Parts, build_parts, effective_spec
 from nblc_jax.pretraining import MAX_REDRAWS, pretrain_alive, warm_start
 from nblc_jax.rollout import Action, EnvStep, Transition, act, collect, env_step, evaluate, observe
-from nblc_jax.train_state import SEED_AXES, Best, EnvCarry, LagrangeState, Totals, TrainState
+from nblc_jax.train_state import SEED_AXES, Best, ChunkMetrics, EnvCarry, Health, LagrangeState, Totals, TrainState
 from nblc_jax.update import advantages, count_totals, refresh_buffers, shuffles, update_epochs
 
 __all__ = [  # the trainer's API; the state pytrees and stages live in the modules named above
     "Trainer", "make_trainer", "make_train", "effective_spec", "eval_key", "EVAL_STREAM",
     "SEED_AXES", "MAX_REDRAWS", "TrainState", "EnvCarry", "Totals", "Best", "LagrangeState",
-    "Transition", "Action", "EnvStep",
+    "Transition", "Action", "EnvStep", "ChunkMetrics", "Health", "finite_checks",
 ]
 
 Array = jax.Array
@@ -68,14 +68,14 @@ class Trainer(NamedTuple):
     init: Callable[[Array], TrainState]
     iteration: Callable[[TrainState], TrainState]
     evaluate: Callable[..., dict[str, Array]]  # (ts, key, num_episodes=None)
-    run_chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
-    metrics: Callable[[TrainState], dict[str, Any]]  # evaluation and totals at a state
+    run_chunk: Callable[[TrainState], tuple[TrainState, ChunkMetrics]]
+    metrics: Callable[[TrainState], ChunkMetrics]  # evaluation and totals at a state
     collect: Callable[[TrainState, Array], tuple[EnvCarry, Transition]]
     act: Callable[..., Action]  # (params, stats, state, key, iteration=None, cert_buffers=None)
     env_step: Callable[..., EnvStep]  # (ts, state, key or None): act, then env.step
     selected: Callable[[TrainState], TrainState]  # the state with its best evaluation's parameters
     train_iters: Callable[[TrainState], TrainState]  # run_chunk's iterations alone
-    close_chunk: Callable[..., tuple[TrainState, dict[str, Array]]]  # (ts, evaluation) -> run_chunk's output
+    close_chunk: Callable[..., tuple[TrainState, ChunkMetrics]]  # (ts, evaluation) -> run_chunk's output
     parts: Parts  # what the stages are bound to
 
 
@@ -142,13 +142,16 @@ def init_state(parts: Parts, key: Array) -> TrainState:
         totals=Totals.zeros(redraws),
         loss_metrics={},
         best=None,
+        health=None,
     )
     if config.keep_best:
         ts = ts.replace(best=Best(params, ts.obs_stats, filter_view(parts, bufs), jnp.asarray(-jnp.inf),
                                   jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32)))
-    # Give the metrics dict its final structure so that scans see a fixed carry.
-    shapes = jax.eval_shape(lambda t: iteration(parts, t).loss_metrics, ts.replace(loss_metrics=None))
-    return ts.replace(loss_metrics=jax.tree.map(jnp.zeros_like, shapes))
+    # Give the metrics dict and the health flags their final structure so that scans see a fixed carry.
+    metrics, flags = jax.eval_shape(lambda t: (lambda n: (n.loss_metrics, n.health.flags))(iteration(parts, t)),
+                                    ts.replace(loss_metrics=None))
+    return ts.replace(loss_metrics=jax.tree.map(jnp.zeros_like, metrics),
+                      health=Health(jnp.asarray(-1, jnp.int32), jax.tree.map(jnp.zeros_like, flags)))
 
 
 # ---------------------------------------------------------------------------- one iteration
@@ -161,13 +164,16 @@ def iteration(parts: Parts, ts: TrainState) -> TrainState:
     lagrange_value = lagrange.value if spec.lagrangian else jnp.zeros(())
     perms, k_mb = shuffles(k_sgd, config.num_epochs, traj.cost.size)
     bufs = refresh_buffers(parts, ts, traj, flat, perms[0], k_rep)
-    params, opt_state, metrics = update_epochs(parts, ts, flat, perms, k_mb, bufs, k_rep, lagrange_value)
+    params, opt_state, metrics, loss_flags = update_epochs(parts, ts, flat, perms, k_mb, bufs, k_rep, lagrange_value)
     if parts.experience:  # what arms the filter (`arm_accuracy`)
         bufs = bufs.replace(accuracy=jnp.minimum(
             metrics["barrier/safe_accuracy"], metrics["barrier/unsafe_accuracy"]))
     if spec.lagrangian:
         metrics["lagrange/lambda"] = lagrange.value
         metrics["lagrange/episode_cost"] = lagrange.episode_cost
+    lagrange_terms = {name: ~jnp.isfinite(v) for name, v in metrics.items() if name.startswith("lagrange/")}
+    flags = finite_checks(ts.params, traj, {**loss_flags, **lagrange_terms}, params)
+    health = ts.health.record(ts.iteration, flags) if ts.health is not None else Health(ts.iteration, flags)
     return TrainState(
         params=params,
         opt_state=opt_state,
@@ -180,7 +186,23 @@ def iteration(parts: Parts, ts: TrainState) -> TrainState:
         totals=count_totals(ts.totals, traj),
         loss_metrics=metrics,
         best=ts.best,
+        health=health,
     )
+
+
+def finite_checks(params_in, traj: Transition, loss_flags: dict[str, Array], params_out) -> dict[str, Array]:
+    """name -> whether that quantity of one iteration holds a non-finite number, for what the
+    iteration starts from (its parameters), what the env gave it (observations, rewards, costs),
+    what it computed (`loss_flags`: each loss term and the gradient norm at the update's first
+    failing step, `update.first_failing_step`, and the Lagrange terms) and what it leaves (the
+    updated parameters); `train_state.HEALTH_ORDER` is the order in which it meets them."""
+    bad = lambda tree: ~jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))  # noqa: E731
+    return {
+        **{f"parameters/{k}": bad(v) for k, v in params_in.items()},
+        "observation": bad((traj.obs, traj.next_obs)), "reward": bad(traj.reward), "cost": bad(traj.cost),
+        **{f"loss/{k}": v for k, v in loss_flags.items()},
+        **{f"updated parameters/{k}": bad(v) for k, v in params_out.items()},
+    }
 
 
 def train_iters(parts: Parts, ts: TrainState) -> TrainState:
@@ -203,16 +225,16 @@ def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True
     return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
 
 
-def close_chunk(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True) -> tuple[TrainState, dict[str, Array]]:
+def close_chunk(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True) -> tuple[TrainState, ChunkMetrics]:
     """The chunk's metrics from its evaluation `ev` (of `evaluate(ts, eval_key(ts))`), and
     ts with keep_best's candidate updated by it where `candidate` (a bool, traced or not)."""
-    metrics = {"eval": ev, "totals": ts.totals, "loss": ts.loss_metrics}
+    metrics = ChunkMetrics(eval=ev, totals=ts.totals, loss=ts.loss_metrics, health=ts.health)
     if parts.config.keep_best:
         ts = ts.replace(best=keep_best(parts, ts, ev, candidate))
     return ts, metrics
 
 
-def run_chunk(parts: Parts, ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+def run_chunk(parts: Parts, ts: TrainState) -> tuple[TrainState, ChunkMetrics]:
     """`iters_per_eval` iterations, then one evaluation: the unit between checkpoints.
 
     Equal to train_iters, evaluate and close_chunk in turn; the runner calls those three as
@@ -221,7 +243,7 @@ def run_chunk(parts: Parts, ts: TrainState) -> tuple[TrainState, dict[str, Array
     return close_chunk(parts, ts, evaluate(parts, ts, eval_key(ts)))
 
 
-def chunk_metrics(parts: Parts, ts: TrainState) -> dict[str, Any]:
+def chunk_metrics(parts: Parts, ts: TrainState) -> ChunkMetrics:
     """The metrics of an evaluation at ts that is no keep_best candidate (before training)."""
     return close_chunk(parts, ts, evaluate(parts, ts, eval_key(ts)), False)[1]
 
@@ -260,7 +282,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     )
 
 
-def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[Array], tuple[TrainState, dict[str, Array]]]:
+def make_train(config: Config, env: Env, mesh: Mesh | None = None) -> Callable[[Array], tuple[TrainState, ChunkMetrics]]:
     """train(key) -> (final TrainState, metrics stacked over the num_evals + 1 evaluations).
 
     Pure and jittable; `jax.vmap(make_train(config, env))(keys)` trains one seed per key.

@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from nblc_jax import losses
 from nblc_jax.experience import cost_labels
@@ -156,45 +157,60 @@ def minibatch_step(parts: Parts, obs_stats, bufs, lagrange_value: Array, with_ce
         args = (params, obs_stats, mb, lagrange_value)
     (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(*args)
     params, opt_state = apply_grads(parts.opts, params, opt_state, grads, with_certs)
-    return (params, opt_state), metrics
+    return (params, opt_state), {**metrics, "update/grad_norm": optax.global_norm(grads)}
 
 
-def epoch(step, num_minibatches: int, flat: Batch, carry, xs):
-    """One pass of `step` (`minibatch_step`, bound) over the batch `flat` in the order of
+def epoch(sgd_step, num_minibatches: int, flat: Batch, carry, xs):
+    """One pass of `sgd_step` (`minibatch_step`, bound) over the batch `flat` in the order of
     xs = (perm (T E,), key): num_minibatches minibatches of T E / num_minibatches rows."""
     perm, k_mb = xs
     mb_size = perm.shape[0] // num_minibatches  # explicit: a (T E, 0) leaf takes no -1
     mbs = jax.tree.map(lambda x: x[perm].reshape((num_minibatches, mb_size) + x.shape[1:]), flat)
     keys = jax.random.split(k_mb, num_minibatches)
-    return jax.lax.scan(step, carry, (mbs, keys))
+    return jax.lax.scan(sgd_step, carry, (mbs, keys))
 
 
 def update_epochs(parts: Parts, ts: TrainState, flat: Batch, perms: Array, k_mb: Array, bufs,
                   k_rep: Array, lagrange_value: Array):
     """`num_epochs` shuffled passes over the batch: the joint loss (Eq. 7) in the first
     `cert_epochs`, L_PPO alone after, preceded for the experience barrier by its
-    barrier-only steps. Returns (params, opt_state, metrics averaged over the steps)."""
+    barrier-only steps. Returns (params, opt_state, metrics averaged over the steps, and for
+    each metric whether it was non-finite at the first step where any was: `first_failing_step`)."""
     config = parts.config
     params0, opt0 = ts.params, ts.opt_state
     if parts.experience:
         params0, opt0 = barrier_steps(parts, params0, opt0, bufs, k_rep)
 
     def passes(with_certs, carry, xs):
-        step = functools.partial(minibatch_step, parts, ts.obs_stats, bufs, lagrange_value, with_certs)
-        return jax.lax.scan(functools.partial(epoch, step, config.num_minibatches, flat), carry, xs)
+        sgd_step = functools.partial(minibatch_step, parts, ts.obs_stats, bufs, lagrange_value, with_certs)
+        return jax.lax.scan(functools.partial(epoch, sgd_step, config.num_minibatches, flat), carry, xs)
 
     # Certificates step with PPO in the first `cert_epochs` epochs (Eq. 7's joint loss),
     # then PPO alone: the certificate losses are the expensive part of an update.
     cert_epochs = config.cert_epochs or (config.num_epochs if parts.experience else 1)
     n_cert = min(cert_epochs, config.num_epochs) if parts.uses_certs else 0
-    carry, metrics = (params0, opt0), {}
+    carry, metrics, failed, flags = (params0, opt0), {}, jnp.asarray(False), {}
     if n_cert:
         carry, metrics = passes(True, carry, (perms[:n_cert], k_mb[:n_cert]))
+        failed, flags = first_failing_step(metrics)
     if config.num_epochs > n_cert:
         carry, ppo_metrics = passes(False, carry, (perms[n_cert:], k_mb[n_cert:]))
+        _, ppo_flags = first_failing_step(ppo_metrics)
+        flags = {name: jnp.where(failed, flags.get(name, False), ppo_flags.get(name, False))
+                 for name in {**flags, **ppo_flags}}
         metrics = {**ppo_metrics, **{name: v for name, v in metrics.items() if name not in ppo_metrics}}
     params, opt_state = carry
-    return params, opt_state, jax.tree.map(jnp.mean, metrics)
+    return params, opt_state, jax.tree.map(jnp.mean, metrics), flags
+
+
+def first_failing_step(metrics: dict[str, Array]) -> tuple[Array, dict[str, Array]]:
+    """For metrics stacked over the steps of a pass (each (epochs, minibatches), in time order):
+    whether any step met a non-finite value, and which metrics were non-finite at the first such
+    step. A NaN gradient at step k makes every later step's loss NaN too; this names the cause."""
+    bad = {name: ~jnp.isfinite(v).reshape(-1) for name, v in metrics.items()}
+    any_bad = jnp.any(jnp.stack(list(bad.values())), axis=0)
+    first = jnp.argmax(any_bad)
+    return jnp.any(any_bad), {name: b[first] for name, b in bad.items()}
 
 
 # ---------------------------------------------------------------------------- totals

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -62,8 +63,11 @@ def use_compilation_cache(path: str | None) -> None:
     is a hash of the lowered program, its compiler options, the jax and jaxlib versions and the
     device, so a code change that changes a program misses the cache rather than reusing a stale
     entry. Every program is cached, however short its compile. JAX does not bound the
-    directory's size (that needs the `filelock` package); delete it to reclaim the space.
+    directory's size (that needs the `filelock` package); delete it to reclaim the space. An
+    entry that cannot be written (a full disk) is skipped without JAX's warning per program:
+    it costs a compile in the next process, nothing in this one.
     """
     jax.config.update("jax_compilation_cache_dir", path)
     if path is not None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        warnings.filterwarnings("ignore", message="Error writing persistent compilation cache entry")

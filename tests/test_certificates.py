@@ -7,6 +7,7 @@ import pytest
 
 from envs.unicycle import Unicycle
 from nblc_jax.certificates import make_certificates, replay_add, replay_init, replay_sample
+from nblc_jax.param_keys import BARRIER, LYAPUNOV
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def test_lyapunov_is_zero_on_the_goal_set_and_positive_off_it(certs, seed):
     env, c, _ = certs
     params = make_certificates(env, __import__("conftest").tiny_config(algo="nblc")).init(jax.random.PRNGKey(seed))
     goal = jnp.array([2.4, 2.6, 0.0, 0.0])
-    V = c.lyapunov(params["lyapunov"], goal)
+    V = c.lyapunov(params[LYAPUNOV], goal)
     for theta, speed in ((-2.0, 0.0), (0.0, 1.5), (1.3, -0.7)):  # heading, speed free at the goal
         assert float(V(jnp.array([2.4, 2.6, theta, speed]))) == pytest.approx(0.0, abs=1e-10)
     rng = np.random.default_rng(seed)
@@ -54,7 +55,7 @@ def test_labels_follow_the_braking_backup(certs):
 
 def test_barrier_loss_hinges_by_hand(certs):
     env, c, params = certs
-    zero = jax.tree.map(jnp.zeros_like, params["barrier"])  # every h_k = 0
+    zero = jax.tree.map(jnp.zeros_like, params[BARRIER])  # every h_k = 0
     from envs.unicycle import SENSED
 
     h0 = -0.01 * np.log(SENSED)  # the soft-min of the sensed hazards' zeros
@@ -68,7 +69,7 @@ def test_barrier_loss_hinges_by_hand(certs):
     _, m = c.barrier_loss(zero, far, g_far)
     assert float(m["barrier/safe_hinge"]) == pytest.approx(0.02 - h0, abs=1e-5)
     both = jnp.concatenate([centre, far])
-    grads = jax.grad(lambda p: c.barrier_loss(p, both, c.clearance(both))[0])(params["barrier"])
+    grads = jax.grad(lambda p: c.barrier_loss(p, both, c.clearance(both))[0])(params[BARRIER])
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
 
 
@@ -112,8 +113,8 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     config = tiny_config(algo=algo)
     filt = jax.jit(make_action_filter(config, env, c))
     goal = jnp.array([2.5, 2.5, 0.0, 0.0])
-    V = c.lyapunov(params["lyapunov"], goal)
-    h = c.barrier(params["barrier"])
+    V = c.lyapunov(params[LYAPUNOV], goal)
+    h = c.barrier(params[BARRIER])
     box = dict(a_low=-jnp.ones(2), a_high=jnp.ones(2))
     lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
     if algo == "nblc":
@@ -181,9 +182,9 @@ def test_a_dead_barrier_is_drawn_again_after_the_warm_start():
     np.testing.assert_allclose(visited.clearance[:, :n].reshape(-1), certs.clearance(states), rtol=1e-5, atol=1e-5)
     # near the starts: the unicycle resets around (-2.5, -2.5) and moves at most 4 * 0.05 * 2 m
     assert float(jnp.max(jnp.abs(states[:, :2] - jnp.array([-2.5, -2.5])))) < 1.5
-    certified = np.asarray(jax.vmap(certs.certified)(ts.params["barrier"], ts.cert_buffers.domain))
+    certified = np.asarray(jax.vmap(certs.certified)(ts.params[BARRIER], ts.cert_buffers.domain))
     redraws = np.asarray(ts.totals.barrier_redraws)
-    first = jax.vmap(lambda k: certs.init(jax.random.split(k, 8)[3])["barrier"])(
+    first = jax.vmap(lambda k: certs.init(jax.random.split(k, 8)[3])[BARRIER])(
         jax.random.split(jax.random.PRNGKey(0), 8))
     first_certified = np.asarray(jax.vmap(certs.certified)(first, ts.cert_buffers.domain))
     assert np.all((redraws > 0) == (first_certified < DEAD_BELOW))  # redrawn exactly when dead

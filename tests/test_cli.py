@@ -25,31 +25,116 @@ def cli(*args, timeout=600):
     )
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--env=nope"], "unknown env 'nope'; choose one of: cartpole, point_mass, quadrotor, unicycle"),
-        (["--algo=sac"], "unknown algo 'sac'; choose one of: ppo, ppo_lag"),
-        (["--bogus-flag"], "unrecognized arguments: --bogus-flag"),
-        (["--num-envs=0"], "--num-envs=0: must be >= 1"),
-        (["--seeds=abc"], "argument --seeds: invalid int value"),
-        (["--set", "lerning_rate=1"], "unknown config key(s) lerning_rate"),
-        (["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]"),
-        (["--env-kwargs={bad"], "--env-kwargs is not valid JSON"),
-        (["--env-kwargs", '{"wheels": 3}'], "bad --env-kwargs for unicycle"),
-        (["--env=brax:nope"], "unknown brax env 'nope'"),
-        (["--env=brax:inverted_pendulum", "--algo=nblc"], "reports no cost"),
-        (["--resume=/nonexistent"], "no run.json there"),
-        (["--compile-cache=/proc/nope"], "--compile-cache /proc/nope: cannot create it"),
-    ],
-)
-def test_bad_input_gives_one_line_and_exit_code_2(args, message):
+# Every flag of `python -m experiments.run` with the bad values it must refuse and the line it
+# must give (exit 2, one line, no traceback). A flag added to the parser without a row fails
+# `test_every_flag_is_in_the_table`.
+BAD_INPUT = {
+    "--env": [(["--env=nope"], "unknown env 'nope'; choose one of: cartpole, point_mass, quadrotor, unicycle"),
+              (["--env=pkg_nope.mod:Env"], "cannot import pkg_nope.mod"),
+              (["--env=envs.unicycle:Nope"], "envs.unicycle has no attribute Nope"),
+              (["--env=brax:nope"], "unknown brax env 'nope'"),
+              (["--env=brax:inverted_pendulum", "--algo=nblc"], "reports no cost")],
+    "--env-kwargs": [(["--env-kwargs={bad"], "--env-kwargs is not valid JSON"),
+                     (["--env-kwargs=[1]"], "--env-kwargs must be a JSON object"),
+                     (["--env-kwargs", '{"wheels": 3}'], "bad --env-kwargs for unicycle")],
+    "--cost-only": [(["--cost-only=1"], "--cost-only: ignored explicit argument"),
+                    (["--env=brax:inverted_pendulum", "--cost-only"], "reports no cost")],
+    "--algo": [(["--algo=sac"], "unknown algo 'sac'; choose one of: ppo, ppo_lag"), (["--algo="], "unknown algo ''")],
+    "--seeds": [(["--seeds=abc"], "argument --seeds: invalid int value"), (["--seeds=0"], "--seeds=0: must be >= 1")],
+    "--seed": [(["--seed=abc"], "argument --seed: invalid int value"), (["--seed=-1"], "--seed=-1: must be in"),
+               (["--seed=99999999999999999999"], "must be in [0, 2**32 - 1]")],
+    "--total-steps": [(["--total-steps=1e6"], "invalid int value"), (["--total-steps=-5"], "--total-steps=-5: must be >= 1")],
+    "--num-envs": [(["--num-envs=abc"], "invalid int value"), (["--num-envs=0"], "--num-envs=0: must be >= 1")],
+    "--config": [(["--config=/nonexistent.json"], "cannot read config file /nonexistent.json"),
+                 (["--config=/dev/null"], "not valid JSON")],
+    "--set": [(["--set", "novalue"], "--set expects KEY=VALUE, got 'novalue'"), (["--set", "=3"], "--set expects KEY=VALUE"),
+              (["--set", "lerning_rate=1"], "unknown config key(s) lerning_rate (did you mean learning_rate?)"),
+              (["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]"), (["--set", "num_envs=abc"], "num_envs='abc': expected int"),
+              (["--set", "gamma=nan"], "gamma='nan': expected float"),
+              (["--set", "policy_hidden=[0]"], "expected a non-empty tuple of positive ints"),
+              (["--set", "unroll_length=3", "--set", "num_minibatches=7"], "not divisible by num_minibatches=7")],
+    "--out": [(["--out=/proc/nope/x"], "--out /proc/nope/x: cannot create it"),
+              (["--out=/dev/null"], "--out /dev/null: exists and is not a directory")],
+    "--resume": [(["--resume=/nonexistent"], "no run.json there")],
+    "--checkpoint-every": [(["--checkpoint-every=0"], "--checkpoint-every=0: must be >= 1"),
+                           (["--checkpoint-every=abc"], "invalid int value")],
+    "--quiet": [(["--quiet=1"], "--quiet: ignored explicit argument")],
+    "--distributed": [(["--distributed=1"], "--distributed: ignored explicit argument")],
+    "--heartbeat-timeout": [(["--heartbeat-timeout=5"], "--heartbeat-timeout needs --distributed"),
+                            (["--heartbeat-timeout=abc"], "invalid int value")],
+    "--compile-cache": [(["--compile-cache=/proc/nope"], "--compile-cache /proc/nope: cannot create it")],
+    "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument"),
+                           (["--compile-cache=/tmp", "--no-compile-cache"], "not allowed with argument --compile-cache")],
+}
+
+# `python -m experiments.compare`'s flags, as above.
+COMPARE_BAD_INPUT = {
+    "--env": [(["--env=nope"], "unknown env 'nope'")],
+    "--cost-only": [(["--cost-only=1"], "ignored explicit argument")],
+    "--algos": [(["--algos=ppo,sac"], "unknown algo 'sac'"), (["--algos=,"], "unknown algo ','")],
+    "--ablations": [(["--ablations=1"], "ignored explicit argument")],
+    "--seeds": [(["--seeds=abc"], "invalid int value"), (["--seeds=0"], "--seeds=0: must be >= 1")],
+    "--seed": [(["--seed=-1"], "--seed=-1: must be in")],
+    "--total-steps": [(["--total-steps=0"], "--total-steps=0: must be >= 1")],
+    "--num-envs": [(["--num-envs=abc"], "invalid int value")],
+    "--set": [(["--set", "novalue"], "--set expects KEY=VALUE"), (["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]")],
+    "--out": [(["--out=/dev/null"], "exists and is not a directory")],
+    "--quiet": [(["--quiet=1"], "ignored explicit argument")],
+    "--compile-cache": [(["--compile-cache=/proc/nope"], "cannot create it")],
+    "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument")],
+}
+TABLES = {"run": BAD_INPUT, "compare": COMPARE_BAD_INPUT}
+
+# A tiny budget before each case's own flags (the last of a repeated flag counts), so that a case
+# wrongly accepted trains for seconds, not a default run.
+TINY_BASE = ["--total-steps=256", "--num-envs=8", "--seeds=1", "--quiet", "--set", "num_evals=1",
+             "--set", "unroll_length=8", "--set", "num_minibatches=1"]
+BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE]}
+
+# Runs each command's `main` on its cases in one process (one jax import for all of them) and
+# prints [rc, stderr, stdout] per case as JSON; argv[2] is the --out of cases without their own.
+TABLE_RUNNER = """
+import contextlib, importlib, io, json, sys
+out = []
+for module, args in json.loads(sys.argv[1]):
+    err, std = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
+        rc = importlib.import_module("experiments." + module).main(["--out=" + sys.argv[2], *args])
+    out.append([rc, err.getvalue(), std.getvalue()])
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("module", list(TABLES))
+def test_every_flag_is_in_the_table(module):
+    import importlib
+
+    parser = importlib.import_module(f"experiments.{module}").build_parser()
+    flags = {a.option_strings[-1] for a in parser._actions if a.option_strings} - {"--help"}
+    assert flags == set(TABLES[module])
+
+
+def test_bad_input_gives_one_line_and_exit_code_2(tmp_path):
+    cases = [(module, BASE[module] + args, message)
+             for module, table in TABLES.items() for rows in table.values() for args, message in rows]
+    res = subprocess.run([sys.executable, "-c", TABLE_RUNNER, json.dumps([[m, a] for m, a, _ in cases]), str(tmp_path / "run")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "warp" not in res.stderr + res.stdout  # mujoco.mjx's import notice stays silenced
+    for (module, args, message), (rc, err, std) in zip(cases, json.loads(res.stdout.strip().splitlines()[-1])):
+        lines = err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (module, args, rc, err)
+        assert "Traceback" not in err + std, (module, args)
+
+
+@pytest.mark.parametrize("args", [["--bogus-flag"], ["--env=nope"], ["--env=brax:inverted_pendulum", "--algo=nblc"]])
+def test_the_command_itself_answers_bad_input_in_one_line(args):
+    """The same through the real command: stderr as a user sees it, exit code 2."""
     out = cli(*args)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
-    assert "Traceback" not in out.stderr + out.stdout
-    assert "warp" not in out.stderr + out.stdout  # mujoco.mjx's import notice stays silenced
+    assert len(lines) == 1 and lines[0].startswith("error: "), out.stderr
+    assert "Traceback" not in out.stderr + out.stdout and "warp" not in out.stderr + out.stdout
 
 
 def test_a_mistyped_flag_is_answered_before_jax_is_imported():
@@ -74,13 +159,6 @@ def test_the_compilation_cache_flags(tmp_path):
                              capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr
     assert os.listdir(on) and not os.listdir(off)
-
-
-def test_malformed_config_file(tmp_path):
-    path = tmp_path / "c.json"
-    path.write_text('{"num_envs": 8,')
-    out = cli(f"--config={path}")
-    assert out.returncode == 2 and "not valid JSON" in out.stderr and "Traceback" not in out.stderr
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +229,58 @@ def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
     assert "resuming" in res.stdout, where
     assert summary_without_timings(out) == summary_without_timings(reference)
     assert curves_without_wall(out) == curves_without_wall(reference)
+
+
+def test_a_full_disk_stops_in_one_line_and_loses_nothing(finished_run, tmp_path):
+    """A write that fails mid-run (RLIMIT_FSIZE: no file may grow past 20 kB, SIGXFSZ ignored,
+    so writes fail with EFBIG as with a full disk's ENOSPC; the first checkpoint is larger):
+    one line, exit 1, the curve rows kept, no half checkpoint; with room again, --resume
+    finishes the run bit-identical to the uninterrupted one."""
+    import resource
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    reference, _ = finished_run
+    out = tmp_path / "full"
+    res = subprocess.run([sys.executable, "-m", "experiments.run", "--env=unicycle", "--algo=nblc", "--seeds=2",
+                          f"--out={out}", *TINY], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                         preexec_fn=small_files, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and len(lines) == 1, res.stderr[-2000:]
+    assert lines[0].startswith("error: cannot write the run's files: cannot write checkpoint 1") and \
+        "File too large" in lines[0] and f"--resume {out}" in lines[0], lines
+    assert len(curves_without_wall(out)) == 4  # evaluations 0 and 1 of both seeds, written before
+    assert not [d for d in os.listdir(out / "checkpoints") if d.isdigit()]  # none finalised
+    res = cli(f"--resume={out}")
+    assert res.returncode == 0, res.stderr
+    assert summary_without_timings(out) == summary_without_timings(reference)
+    assert curves_without_wall(out) == curves_without_wall(reference)
+
+
+def test_a_nan_from_the_env_stops_the_run_in_one_line_and_keeps_its_checkpoints(tmp_path):
+    """The env's reward turns NaN in a few episodes (tests/faulty_env.py): exit 1 with one line
+    naming the seed, the quantity and the iteration; the checkpoints of the evaluations before
+    it are kept, and --resume restores the last and meets the same NaN again."""
+    import re
+
+    out = tmp_path / "nan"
+    args = ["--env=tests.faulty_env:nan_after", '--env-kwargs={"field": "reward", "p": 0.015}', "--algo=ppo",
+            "--seeds=2", "--seed=1", f"--out={out}", *TINY]
+    first = cli(*args)
+    lines = first.stderr.strip().splitlines()
+    assert first.returncode == 1 and len(lines) == 1, first.stderr[-2000:]
+    found = re.match(r"error: training diverged: seed \d: non-finite reward in iteration (\d+) .*before evaluation (\d+); "
+                     r"data up to the last evaluation is in ", lines[0])
+    assert found, lines[0]
+    evaluation = int(found.group(2))
+    kept = sorted(int(d) for d in os.listdir(out / "checkpoints") if d.isdigit())
+    assert kept == list(range(1, evaluation))[-2:]  # the newest two good ones (max_to_keep)
+    assert len(curves_without_wall(out)) == 2 * evaluation  # every good evaluation's rows, both seeds
+    again = cli(f"--resume={out}")
+    assert again.returncode == 1 and again.stderr.strip().splitlines()[-1] == lines[0], again.stderr[-2000:]
+    assert (f"after evaluation {evaluation - 1}" in again.stdout) == (evaluation > 1), again.stdout
 
 
 def test_certcheck_rejects_an_algorithm_without_a_barrier():

@@ -1,6 +1,8 @@
 """The config: validation with one-line errors, derived sizes, JSON round trip."""
 
+import dataclasses
 import json
+import typing
 
 import pytest
 
@@ -69,3 +71,52 @@ def test_derived_sizes():
     assert c.batch_size == 100 and c.minibatch_size == 20
     assert c.iters_per_eval == 34 and c.num_iterations == 102
     assert c.env_steps_per_seed == 10_200 >= c.total_env_steps
+
+
+def _wrong_type(kind):
+    """A value of another type than the field's (a bool is no int here, a string no number)."""
+    return {bool: 1, int: "3", float: "x", str: 3}.get(kind, "64,64")  # tuples: a string
+
+
+def _out_of_range(name, kind):
+    """A value of the field's type outside its range, or None where every value is in range."""
+    if kind is str:
+        return "no-such-choice"
+    if kind in (int, float):
+        if name == "init_log_std":
+            return 100.0
+        return kind(-1)
+    if kind is bool:
+        return None
+    return [64, 0]  # tuple[int, ...]: a non-positive width
+
+
+def test_every_field_rejects_a_wrong_type_and_an_out_of_range_value():
+    """Table-driven over every field of Config: a new field without validation fails here."""
+    hints = typing.get_type_hints(Config)
+    fields = [f.name for f in dataclasses.fields(Config)]
+    checked = 0
+    for name in fields:
+        kind = hints[name]
+        cases = [_wrong_type(kind)] + ([v] if (v := _out_of_range(name, kind)) is not None else [])
+        for value in cases:
+            with pytest.raises(ConfigError) as err:
+                Config.from_dict({name: value})
+            assert str(err.value).startswith(f"{name}=") or f" {name} " in f" {err.value} ", (name, value, err.value)
+            assert "\n" not in str(err.value)
+            checked += 1
+    unit = [n for n in fields if hints[n] is float and Config(**{n: 0.5}) and not _accepts(n, 1.5)]
+    assert set(unit) == {"gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction", "arm_accuracy"}
+    bools = [n for n in fields if hints[n] is bool]
+    assert checked == 2 * len(fields) - len(bools)  # a bool has no out-of-range value
+    for name in fields:  # a key one letter off gets the field named back
+        with pytest.raises(ConfigError, match=f"\\(did you mean {name}\\?\\)"):
+            Config.from_dict({name + "x": 1})
+
+
+def _accepts(name, value):
+    try:
+        Config(**{name: value})
+        return True
+    except ConfigError:
+        return False

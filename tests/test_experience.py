@@ -19,6 +19,7 @@ from nblc_jax.experience import (
 from nblc_jax.filter import step_project
 from nblc_jax.safety_layer import make_step_filter
 from nblc_jax.trainer import effective_spec, make_train, make_trainer
+from nblc_jax.param_keys import BARRIER
 from test_import_path import Slider
 
 
@@ -204,9 +205,9 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
         ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(1))
         for leaf in jax.tree.leaves((m, ts.params)):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-        cost[algo] = int(m["totals"].cost_steps[-1])
+        cost[algo] = int(m.totals.cost_steps[-1])
     xc = make_experience_certificates(env, cfg)
-    h = jax.vmap(xc.barrier(ts.params["barrier"], ts.cert_buffers.stats))
+    h = jax.vmap(xc.barrier(ts.params[BARRIER], ts.cert_buffers.stats))
     obs = lambda x: jnp.stack([x, 0.0 * x, 1.0 - x], -1)  # noqa: E731  (x, v = 0, goal - x)
     assert np.all(np.asarray(h(obs(jnp.array([1.5, 1.75])))) < 0)  # the cost starts at 1.3
     assert np.all(np.asarray(h(obs(jnp.array([-0.5, 0.0, 0.5])))) > 0)

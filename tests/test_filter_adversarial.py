@@ -52,6 +52,7 @@ from nblc_jax.filter import INFO_KEYS, box_probes
 from nblc_jax.projection import project_soft
 from nblc_jax.safety_layer import make_action_filter, make_step_filter
 from nblc_jax.xla_options import jit as project_jit
+from nblc_jax.param_keys import BARRIER
 
 BATCH = 1024  # states per call: fixed, so that nothing recompiles
 MIN_STATES = 10_000  # per filter path
@@ -266,7 +267,7 @@ def model_path():
     corners = box_probes(low, high)[:-1]
 
     def one(params, s_a, s_b, snap, a_nom, goal, lyap_on):
-        h = certs.barrier(params["barrier"])
+        h = certs.barrier(params[BARRIER])
         s = bisect(h, s_a, s_b, snap)
         s_goal = jnp.concatenate([goal, jnp.zeros(2)])
         a_p, info_p = project(params, s, a_nom, s_goal, lyap_on)
@@ -290,7 +291,7 @@ def model_path():
 
     @project_jit  # compiled as the CLI compiles the trainer's programs
     def batch(params, s, snap, a_nom, goal, lyap_on):
-        h_values = jax.vmap(certs.barrier(params["barrier"]))(s)
+        h_values = jax.vmap(certs.barrier(params[BARRIER]))(s)
         return jax.vmap(functools.partial(one, params))(s, s[partners(h_values)], snap, a_nom, goal, lyap_on)
 
     offset = BarrierNet.tau * np.log(SENSED)  # the soft-min over the sensed hazards adds -tau log K
@@ -302,8 +303,8 @@ def run_model_recipe(recipe, tally):
     fn, shapes, offset = model_path()
     params = initial_params(shapes, recipe["seed"])
     s0, snap, a_nom, goal, lyap = draw_batch(recipe["seed"], recipe)
-    for barrier, bparams in barrier_variants(params["barrier"], recipe, offset).items():
-        out = jax.device_get(fn({**params, "barrier": bparams}, s0, snap, a_nom, goal, lyap))
+    for barrier, bparams in barrier_variants(params[BARRIER], recipe, offset).items():
+        out = jax.device_get(fn({**params, BARRIER: bparams}, s0, snap, a_nom, goal, lyap))
         s, where = out["s"], dict(recipe=recipe, barrier=barrier)
         check_finite_and_boxed(out["a_p"], out["info_p"], recipe, f"{barrier} (project)", s, a_nom)
         check_finite_and_boxed(out["a_r"], out["info_r"], recipe, f"{barrier} (reject)", s, a_nom)

@@ -220,9 +220,9 @@ def test_ppo_trains_an_env_from_an_import_path(factory):
     envs.check_compatible(env, cfg.spec, name)
     assert envs.has_cost(env)
     ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(0))
-    assert int(m["totals"].env_steps[-1]) == cfg.env_steps_per_seed
-    assert int(m["totals"].episodes[-1]) > 0
-    assert int(m["totals"].cost_steps[-1]) > 0  # the cost reached the trainer (metrics / info)
+    assert int(m.totals.env_steps[-1]) == cfg.env_steps_per_seed
+    assert int(m.totals.episodes[-1]) > 0
+    assert int(m.totals.cost_steps[-1]) > 0  # the cost reached the trainer (metrics / info)
     for leaf in jax.tree.leaves((m, ts.params)):
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
 
@@ -238,7 +238,7 @@ def test_safe_algorithms_refuse_an_env_without_cost_and_ppo_trains_it():
         message = str(err.value)
         assert "no cost" in message and "--algo=ppo" in message and "\n" not in message
     _, m = jax.jit(make_train(tiny_config(algo="ppo", episode_length=32), env))(jax.random.PRNGKey(0))
-    assert int(m["totals"].cost_steps[-1]) == 0
+    assert int(m.totals.cost_steps[-1]) == 0
 
 
 def test_the_cli_reports_a_costless_env_in_one_line(tmp_path, capsys):
@@ -293,8 +293,8 @@ def test_safe_algorithms_train_a_constrained_env_from_an_import_path(factory):
         ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(1))
         for leaf in jax.tree.leaves((m, ts.params)):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
-        cost[algo] = int(m["totals"].cost_steps[-1])
-        interventions = float(m["totals"].interventions[-1])
+        cost[algo] = int(m.totals.cost_steps[-1])
+        interventions = float(m.totals.interventions[-1])
         assert (interventions > 0) == (algo == "nblc")
     assert cost["nblc"] == 0 < cost.get("ppo", 1), cost
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from nblc_jax import losses
+from nblc_jax.param_keys import COST_VALUE, POLICY, VALUE
 
 
 def gae_reference(r, v, v_next, term, done, gamma, lam):
@@ -93,8 +94,8 @@ class _Linear:
 
 def _minibatch(rng, B=6, o=3, m=2):
     f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
-    params = {"policy": {"W": 0.3 * f(o, m), "log_std": 0.2 * f(m)}, "value": {"w": f(o)},
-              "cost_value": {"w": f(o)}}
+    params = {POLICY: {"W": 0.3 * f(o, m), "log_std": 0.2 * f(m)}, VALUE: {"w": f(o)},
+              COST_VALUE: {"w": f(o)}}
     mb = {"obs": f(B, o), "a_raw": f(B, m), "logp": f(B) - 2.0, "adv": f(B), "target": f(B),
           "adv_c": f(B), "target_c": f(B)}
     return params, mb
@@ -119,18 +120,18 @@ def test_ppo_loss_on_a_hand_built_minibatch(lagrangian, clip):
     total, metrics = loss(params, None, mb, lam)
     np.testing.assert_allclose(jax.jit(loss)(params, None, mb, lam)[0], total, rtol=1e-6)
     n = {k: np.asarray(v, np.float64) for k, v in mb.items()}
-    P = {k: np.asarray(v, np.float64) for k, v in params["policy"].items()}
+    P = {k: np.asarray(v, np.float64) for k, v in params[POLICY].items()}
     logp = _np_logp(n["a_raw"], n["obs"] @ P["W"], P["log_std"])
     ratio = np.exp(logp - n["logp"])
     adv = (n["adv"] - n["adv"].mean()) / (n["adv"].std() + 1e-8)
     if lagrangian:
         adv = (adv - 0.5 * (n["adv_c"] - n["adv_c"].mean())) / 1.5
     surrogate = ratio * adv if clip is None else np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv)
-    l_v = 0.5 * np.mean((n["obs"] @ np.asarray(params["value"]["w"]) - n["target"]) ** 2)
+    l_v = 0.5 * np.mean((n["obs"] @ np.asarray(params[VALUE]["w"]) - n["target"]) ** 2)
     entropy = np.sum(P["log_std"] + 0.5 * np.log(2 * np.pi * np.e))
     expect = -surrogate.mean() + 0.7 * l_v - 0.05 * entropy
     if lagrangian:
-        expect += 0.7 * 0.5 * np.mean((n["obs"] @ np.asarray(params["cost_value"]["w"]) - n["target_c"]) ** 2)
+        expect += 0.7 * 0.5 * np.mean((n["obs"] @ np.asarray(params[COST_VALUE]["w"]) - n["target_c"]) ** 2)
     np.testing.assert_allclose(total, expect, rtol=1e-5)
     np.testing.assert_allclose(metrics["ppo/policy_loss"], -surrogate.mean(), rtol=1e-5)
     np.testing.assert_allclose(metrics["ppo/clip_fraction"], np.mean(np.abs(ratio - 1) > 0.2))

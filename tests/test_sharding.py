@@ -66,7 +66,7 @@ SCRIPT = textwrap.dedent("""
     assert ts_4.env.state.obs.sharding.shard_shape(ts_4.env.state.obs.shape)[0] == cfg.num_envs // 4
     jax.tree.map(close, ts_1.params, ts_4.params)
     jax.tree.map(close, ts_1.obs_stats, ts_4.obs_stats)
-    close(m_1["eval"]["return"], m_4["eval"]["return"])
+    close(m_1.eval["return"], m_4.eval["return"])
     print("envs sharded: equal")
 
     # 4 seeds, one per device (mesh 4 x 1), against the same 4 seeds vmapped on one device
@@ -79,7 +79,7 @@ SCRIPT = textwrap.dedent("""
     leaf = jax.tree.leaves(ts_s.params)[0]
     assert len(leaf.sharding.device_set) == 4 and leaf.sharding.shard_shape(leaf.shape)[0] == 1
     jax.tree.map(close, ts_v.params, ts_s.params)
-    close(m_v["eval"]["return"], m_s["eval"]["return"])
+    close(m_v.eval["return"], m_s.eval["return"])
     print("seeds sharded: equal")
 
     # The CLI, each (algo, seeds) of CLI_RUNS on the 4 devices: seeds=2 a 2 x 2 mesh (both axes),

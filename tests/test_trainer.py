@@ -10,6 +10,7 @@ from nblc_jax.networks import GaussianPolicy, gaussian_log_prob
 from nblc_jax.normalizer import normalize
 from nblc_jax.sharding import seed_vmap
 from nblc_jax.trainer import SEED_AXES, make_train, make_trainer
+from nblc_jax.param_keys import BARRIER, POLICY
 
 ENV = Unicycle()
 
@@ -23,17 +24,17 @@ def test_vmapped_seeds_equal_separate_runs():
         ts_i, m_i = train(keys[i])
         for a, b in zip(jax.tree.leaves(ts_i.params), jax.tree.leaves(jax.tree.map(lambda x: x[i], ts_v.params))):
             np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
-        np.testing.assert_allclose(m_i["eval"]["return"], m_v["eval"]["return"][i], rtol=1e-3, atol=1e-3)
-        assert int(m_i["totals"].env_steps[-1]) == int(m_v["totals"].env_steps[i, -1]) == cfg.env_steps_per_seed
+        np.testing.assert_allclose(m_i.eval["return"], m_v.eval["return"][i], rtol=1e-3, atol=1e-3)
+        assert int(m_i.totals.env_steps[-1]) == int(m_v.totals.env_steps[i, -1]) == cfg.env_steps_per_seed
     # and the seeds really differ
     assert not np.allclose(jax.tree.leaves(ts_v.params)[0][0], jax.tree.leaves(ts_v.params)[0][1])
     # keep_best: each seed keeps the evaluation of highest mean return (ppo has no cost limit),
     # the newer on a tie; the one before training is no candidate
     for i in range(2):
-        rets = np.asarray(m_v["eval"]["return"][i]).mean(-1)[1:]
+        rets = np.asarray(m_v.eval["return"][i]).mean(-1)[1:]
         j = len(rets) - 1 - int(np.argmax(rets[::-1]))
         np.testing.assert_allclose(ts_v.best.ret[i], rets[j], rtol=1e-6)
-        assert int(ts_v.best.env_steps[i]) == int(m_v["totals"].env_steps[i, 1 + j])
+        assert int(ts_v.best.env_steps[i]) == int(m_v.totals.env_steps[i, 1 + j])
         same = [np.array_equal(a[i], b[i]) for a, b in zip(jax.tree.leaves(ts_v.best.params), jax.tree.leaves(ts_v.params))]
         assert all(same) == (j == len(rets) - 1)
         chosen = make_trainer(cfg, ENV).selected(ts_v)
@@ -71,7 +72,7 @@ def test_vmapped_seeds_equal_separate_runs_with_the_filter():
             assert agreement(a0, b0) >= 0.999, name
             a, b = flat(ts_i.params[name]), flat(ts_v.params[name], i)
             assert np.max(np.abs(a - b)) <= adam_bound, name
-            if name != "barrier":
+            if name != BARRIER:
                 assert agreement(a, b) >= 0.99, name
         assert int(ts_i.totals.cost_steps) == int(ts_v.totals.cost_steps[i])
 
@@ -101,7 +102,7 @@ def test_seed_vmapped_chunk_keeps_the_warmup_branch():
     assert ts_b.iteration.shape == (2,)
     assert "cond" not in _primitives(jax.make_jaxpr(jax.vmap(tr.run_chunk))(ts_b).jaxpr)
     ts2, m = jax.eval_shape(chunk, ts)  # traced, not compiled: the shapes are the point here
-    assert ts2.iteration.shape == () and m["eval"]["return"].shape[0] == 2
+    assert ts2.iteration.shape == () and m.eval["return"].shape[0] == 2
 
 
 def test_ratio_uses_the_stored_proposal_not_the_filtered_action():
@@ -113,7 +114,7 @@ def test_ratio_uses_the_stored_proposal_not_the_filtered_action():
     ts = jax.jit(tr.iteration)(ts)  # a trained barrier and a normaliser with data
     _, traj = jax.jit(tr.collect)(ts, jax.random.PRNGKey(1))
     policy = GaussianPolicy(cfg.policy_hidden, 2, cfg.activation, cfg.init_log_std)
-    mean, log_std = policy.apply(ts.params["policy"], normalize(ts.obs_stats, traj.obs, cfg.obs_clip))
+    mean, log_std = policy.apply(ts.params[POLICY], normalize(ts.obs_stats, traj.obs, cfg.obs_clip))
     logp_raw = gaussian_log_prob(traj.a_raw, mean, log_std)
     np.testing.assert_allclose(logp_raw, traj.logp, rtol=1e-5, atol=1e-5)  # ratio == 1 before the update
     changed = np.asarray(traj.filter_info["intervened"]) > 0
@@ -153,7 +154,7 @@ def test_ppo_learns_the_unicycle():
                       num_minibatches=4, num_epochs=4, num_evals=4, num_eval_envs=32,
                       episode_length=300)
     _, m = jax.jit(make_train(cfg, ENV))(jax.random.PRNGKey(0))
-    ret = np.asarray(m["eval"]["return"]).mean(-1)
+    ret = np.asarray(m.eval["return"]).mean(-1)
     assert ret[-1] >= ret[0] + 3.0, ret
 
 
@@ -169,7 +170,7 @@ def test_an_annealed_learning_rate_falls_linearly_to_its_end_fraction():
     for _ in range(cfg.num_iterations):
         new = step(ts)
         moves.append(max(float(jnp.max(jnp.abs(a - b))) for a, b in
-                         zip(jax.tree.leaves(new.params["policy"]), jax.tree.leaves(ts.params["policy"]))))
+                         zip(jax.tree.leaves(new.params[POLICY]), jax.tree.leaves(ts.params[POLICY]))))
         ts = new
     # Adam's steps are about lr * sign(g): the largest move tracks the schedule's mean lr.
     updates = cfg.num_epochs * cfg.num_minibatches
