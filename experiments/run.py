@@ -80,13 +80,20 @@ def set_up_cache(args) -> None:
         use_compilation_cache(None)
         return
     path = args.compile_cache or default_cache_dir()
+    writable_dir(path, "--compile-cache", " (or pass --no-compile-cache)")
+    use_compilation_cache(path)
+
+
+def writable_dir(path: str, flag: str, hint: str = "") -> None:
+    """Makes directory `path` where it is missing; UsageError where it cannot be made or written."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"{flag} {path}: exists and is not a directory")
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
-        raise UsageError(f"--compile-cache {path}: cannot create it ({e.strerror})") from None
+        raise UsageError(f"{flag} {path}: cannot create it ({e.strerror or e})") from None
     if not os.access(path, os.W_OK):
-        raise UsageError(f"--compile-cache {path}: not writable (or pass --no-compile-cache)")
-    use_compilation_cache(path)
+        raise UsageError(f"{flag} {path}: not writable{hint}")
 
 
 def parse_set(items: Sequence[str], what: str = "--set") -> dict[str, Any]:
@@ -179,14 +186,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
 def check_out(out: str) -> None:
     """Makes the run directory (the runner would), so that an unusable --out is a usage error
     before anything compiles."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UsageError(f"--out {out}: exists and is not a directory")
-    try:
-        os.makedirs(out, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out {out}: cannot create it ({e.strerror or e})") from None
-    if not os.access(out, os.W_OK):
-        raise UsageError(f"--out {out}: not writable")
+    writable_dir(out, "--out")
 
 
 def _is_main() -> bool:
