@@ -44,6 +44,10 @@ class Config:
     # the evaluation after training runs the parameters of each seed's best evaluation during
     # training (`metrics.better_evaluation`), on episodes of its own key stream
     keep_best: bool = True
+    # keep_best: an evaluation in which no episode violated beats one in which any did (then the
+    # order of `metrics.better_evaluation`): the filter's promise as the selection's first key.
+    # Measured on the cost-only tasks (docs/dev-notes.md); not the default
+    keep_best_violation_free: bool = False
     # ---- PPO
     num_minibatches: int = 8
     num_epochs: int = 4

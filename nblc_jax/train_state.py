@@ -70,6 +70,7 @@ class Best:
     ret: Array
     cost: Array
     env_steps: Array
+    violation_free: Array  # bool: no episode of that evaluation had a cost
 
 
 @struct.dataclass

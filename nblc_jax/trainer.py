@@ -146,7 +146,7 @@ def init_state(parts: Parts, key: Array) -> TrainState:
     )
     if config.keep_best:
         ts = ts.replace(best=Best(params, ts.obs_stats, filter_view(parts, bufs), jnp.asarray(-jnp.inf),
-                                  jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32)))
+                                  jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32), jnp.asarray(False)))
     # Give the metrics dict and the health flags their final structure so that scans see a fixed carry.
     metrics, flags = jax.eval_shape(lambda t: (lambda n: (n.loss_metrics, n.health.flags))(iteration(parts, t)),
                                     ts.replace(loss_metrics=None))
@@ -218,10 +218,12 @@ def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True
     is the one the final evaluation runs, so only evaluations under it are candidates."""
     settled_from = parts.warmup_iters if parts.spec.lyapunov == "soft" else 0
     cost_limit = parts.config.cost_limit if parts.spec.needs_cost else None
-    ret, cost = jnp.mean(ev["return"]), jnp.mean(ev["cost"])
+    ret, cost, clean = jnp.mean(ev["return"]), jnp.mean(ev["cost"]), jnp.all(ev["cost_steps"] == 0)
     wins = better_evaluation(ret, cost, ts.best.ret, ts.best.cost, cost_limit)
+    if parts.config.keep_best_violation_free:
+        wins = jnp.where(clean != ts.best.violation_free, clean, wins)
     wins = wins & (ts.iteration >= settled_from) & candidate
-    new = Best(ts.params, ts.obs_stats, filter_view(parts, ts.cert_buffers), ret, cost, ts.totals.env_steps)
+    new = Best(ts.params, ts.obs_stats, filter_view(parts, ts.cert_buffers), ret, cost, ts.totals.env_steps, clean)
     return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
 
 

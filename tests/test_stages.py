@@ -170,3 +170,28 @@ def test_advantages_of_built_parts_are_gae_of_the_value_nets():
     assert "s" not in flat  # no certificates in ppo_lag
     np.testing.assert_allclose(lagrange.episode_cost, 2.0)  # two episodes of cost 2 ended
     assert float(lagrange.value) > 0.0  # 2 > cost_limit: lambda rises
+
+
+def test_keep_best_puts_a_violation_free_evaluation_first_where_asked():
+    """Three evaluations in turn: A (return 5, no violating episode), B (return 9, one episode with
+    cost 1, mean cost within the limit 1), C (return 7, none). By the constrained order B wins
+    over A and stays (C's return is lower); with keep_best_violation_free, B cannot beat the
+    violation-free A, and C (violation-free, higher return than A) wins."""
+    from nblc_jax.train_state import Best
+    from nblc_jax.trainer import keep_best
+
+    def ev(ret, costs):
+        costs = jnp.asarray(costs, jnp.float32)
+        return {"return": jnp.full(4, float(ret)), "cost": costs, "cost_steps": (costs > 0).astype(jnp.int32)}
+
+    evaluations = [("A", ev(5, [0, 0, 0, 0])), ("B", ev(9, [1, 0, 0, 0])), ("C", ev(7, [0, 0, 0, 0]))]
+    for first_key, kept in ((False, "B"), (True, "C")):
+        parts = SimpleNamespace(config=SimpleNamespace(cost_limit=1.0, keep_best_violation_free=first_key),
+                                spec=SimpleNamespace(lyapunov="hard", needs_cost=True), experience=False, warmup_iters=0)
+        best = Best({"name": jnp.asarray(-1)}, None, None, jnp.asarray(-jnp.inf), jnp.asarray(jnp.inf),
+                    jnp.asarray(0), jnp.asarray(False))
+        for i, (name, e) in enumerate(evaluations):
+            ts = SimpleNamespace(params={"name": jnp.asarray(i)}, obs_stats=None, cert_buffers=None,
+                                 totals=SimpleNamespace(env_steps=jnp.asarray(i)), iteration=jnp.asarray(i), best=best)
+            best = keep_best(parts, ts, e)
+        assert evaluations[int(best.params["name"])][0] == kept, (first_key, int(best.params["name"]))
