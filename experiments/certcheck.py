@@ -60,12 +60,8 @@ def check(env, config, keys, test_states: int) -> list[dict[str, float]]:
     ]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    import experiments  # noqa: F401  (quiet imports)
-    import envs
-    from experiments.run import DEFAULT_ALGO, Parser, UsageError, parse_set
-    from nblc_jax.certificates import DEAD_BELOW, make_certificates
-    from nblc_jax.config import Config, ConfigError
+def build_parser():
+    from experiments.run import DEFAULT_ALGO, Parser
 
     p = Parser(prog="python -m experiments.certcheck", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
@@ -74,11 +70,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-states", type=int, default=2048)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from experiments.run import UsageError, check_counts, parse_set
+
+    try:  # the flags first, before jax is imported
+        args = build_parser().parse_args(argv)
+        check_counts(args, ("seeds", "test_states"))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import envs
+    from nblc_jax.certificates import DEAD_BELOW, make_certificates
+    from nblc_jax.config import Config, ConfigError
+
     try:
-        args = p.parse_args(argv)
-        for name in ("seeds", "test_states"):
-            if getattr(args, name) < 1:
-                raise UsageError(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 1")
         config = Config.from_dict({**envs.default_overrides(args.env), "algo": args.algo, **parse_set(args.set)})
         if not config.spec.learns_barrier:
             raise UsageError(f"--algo={args.algo} learns no barrier; use nblc or one of its ablations with a barrier")

@@ -12,7 +12,6 @@ marked. Default picture: DIR/evaluation.png.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -87,10 +86,30 @@ def draw(path, env, trainer, certs, ts, traj, title, barrier=None):
     plt.close(fig)
 
 
+def build_parser():
+    from experiments.run import Parser
+
+    p = Parser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir")
+    p.add_argument("--episodes", type=int, default=256, help="evaluation episodes per seed")
+    p.add_argument("--seed", type=int, default=0, help="which seed to draw")
+    p.add_argument("--out", default=None, help="the picture's file (default RUN_DIR/evaluation.png)")
+    return p
+
+
 def main(argv=None) -> int:
-    import experiments  # noqa: F401  (quiet imports)
-    import envs
     from experiments.run import UsageError
+
+    try:  # the flags first, before the env and the checkpoint are read
+        args = build_parser().parse_args(argv)
+        if args.episodes < 1:
+            raise UsageError(f"--episodes={args.episodes}: must be >= 1")
+        if args.out is not None and os.path.isdir(args.out):
+            raise UsageError(f"--out {args.out}: is a directory; give the picture's file name")
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import envs
     from nblc_jax import metrics as M
     from nblc_jax.certificates import make_certificates
     from nblc_jax.experience import cert_source, make_experience_certificates
@@ -100,13 +119,9 @@ def main(argv=None) -> int:
     from nblc_jax.trainer import SEED_AXES, make_trainer
     from nblc_jax.xla_options import jit
 
-    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir")
-    p.add_argument("--episodes", type=int, default=256, help="evaluation episodes per seed")
-    p.add_argument("--seed", type=int, default=0, help="which seed to draw")
-    p.add_argument("--out", default=None)
     try:
-        args = p.parse_args(argv)
+        if not os.path.exists(os.path.join(args.run_dir, "run.json")):
+            raise UsageError(f"{args.run_dir}: no run.json there (not a run directory)")
         meta = load_json_object(os.path.join(args.run_dir, "run.json"))
         config = Config.from_json(os.path.join(args.run_dir, "config.json"))
         inner = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})

@@ -83,23 +83,38 @@ COMPARE_BAD_INPUT = {
     "--compile-cache": [(["--compile-cache=/proc/nope"], "cannot create it")],
     "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument")],
 }
-TABLES = {"run": BAD_INPUT, "compare": COMPARE_BAD_INPUT}
+# `python -m experiments.evaluate RUN_DIR` ({run}: a finished two-seed run) and `certcheck`.
+EVALUATE_BAD_INPUT = {
+    "--episodes": [(["{run}", "--episodes=0"], "--episodes=0: must be >= 1"), (["{run}", "--episodes=abc"], "invalid int value")],
+    "--seed": [(["{run}", "--seed=2"], "--seed=2: the run has seeds 0..1"), (["/nonexistent"], "no run.json there")],
+    "--out": [(["{run}", "--out=/tmp"], "--out /tmp: is a directory")],
+}
+CERTCHECK_BAD_INPUT = {
+    "--env": [(["--env=nope"], "unknown env 'nope'")],
+    "--algo": [(["--algo=ppo"], "--algo=ppo learns no barrier"), (["--algo=sac"], "unknown algo 'sac'")],
+    "--seeds": [(["--seeds=0"], "--seeds=0: must be >= 1")],
+    "--seed": [(["--seed=-1"], "--seed=-1: must be in")],
+    "--test-states": [(["--test-states=abc"], "invalid int value")],
+    "--set": [(["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]")],
+}
+TABLES = {"run": BAD_INPUT, "compare": COMPARE_BAD_INPUT, "evaluate": EVALUATE_BAD_INPUT,
+          "certcheck": CERTCHECK_BAD_INPUT}
 
 # A tiny budget before each case's own flags (the last of a repeated flag counts), so that a case
-# wrongly accepted trains for seconds, not a default run.
-TINY_BASE = ["--total-steps=256", "--num-envs=8", "--seeds=1", "--quiet", "--set", "num_evals=1",
+# wrongly accepted trains for seconds, not a default run; {out}: a fresh directory.
+TINY_BASE = ["--out={out}", "--total-steps=256", "--num-envs=8", "--seeds=1", "--quiet", "--set", "num_evals=1",
              "--set", "unroll_length=8", "--set", "num_minibatches=1"]
-BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE]}
+BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE], "evaluate": [], "certcheck": ["--seeds=1"]}
 
 # Runs each command's `main` on its cases in one process (one jax import for all of them) and
-# prints [rc, stderr, stdout] per case as JSON; argv[2] is the --out of cases without their own.
+# prints [rc, stderr, stdout] per case as JSON.
 TABLE_RUNNER = """
 import contextlib, importlib, io, json, sys
 out = []
 for module, args in json.loads(sys.argv[1]):
     err, std = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
-        rc = importlib.import_module("experiments." + module).main(["--out=" + sys.argv[2], *args])
+        rc = importlib.import_module("experiments." + module).main(args)
     out.append([rc, err.getvalue(), std.getvalue()])
 print(json.dumps(out))
 """
@@ -114,10 +129,11 @@ def test_every_flag_is_in_the_table(module):
     assert flags == set(TABLES[module])
 
 
-def test_bad_input_gives_one_line_and_exit_code_2(tmp_path):
-    cases = [(module, BASE[module] + args, message)
+def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, finished_run):
+    where = lambda a: a.replace("{out}", str(tmp_path / "run")).replace("{run}", str(finished_run[0]))  # noqa: E731
+    cases = [(module, [where(a) for a in BASE[module] + args], message)
              for module, table in TABLES.items() for rows in table.values() for args, message in rows]
-    res = subprocess.run([sys.executable, "-c", TABLE_RUNNER, json.dumps([[m, a] for m, a, _ in cases]), str(tmp_path / "run")],
+    res = subprocess.run([sys.executable, "-c", TABLE_RUNNER, json.dumps([[m, a] for m, a, _ in cases])],
                          cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert res.returncode == 0, res.stderr[-3000:]
     assert "warp" not in res.stderr + res.stdout  # mujoco.mjx's import notice stays silenced
