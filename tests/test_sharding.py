@@ -4,7 +4,7 @@ On 4 CPU devices of one process (XLA_FLAGS=--xla_force_host_platform_device_coun
 subprocess, since the device count is fixed when jax starts): envs sharded over 4 devices give
 the unsharded learning result, seeds sharded over 4 devices the unsharded per-seed results, and
 the CLI trains and resumes mid-run with seeds and envs both sharded (CLI_RUNS;
-NBLC_SHARDING_CLI=all for every algorithm with seeds, envs, or both sharded).
+NBLC_SHARDING_CLI=all for every algorithm with seeds, envs, or both sharded, or a list of them).
 
 On 2 processes of 2 CPU devices each (jax.distributed, `experiments.launch`): a run whose
 process 1 is killed stops within a bounded time with one line, and resumed gives the
@@ -37,9 +37,11 @@ TINY = ["--env=unicycle", *TINY_CLI, "--total-steps=1536", "--set", "num_evals=3
 # (algo, seeds) trained and resumed through the CLI on 4 devices. By default only "ppo" on the
 # 2 x 2 mesh (both axes; also the reference of the two-process run): every run costs its own
 # compilations, and the suite's budget holds one (the envs-only and seeds-only layouts are the
-# library checks above). NBLC_SHARDING_CLI=all: every algorithm on every layout (24 runs).
+# library checks above). NBLC_SHARDING_CLI=all: every algorithm on every layout (24 runs);
+# NBLC_SHARDING_CLI=ALGO,ALGO: those on every layout.
 LAYOUTS = (2, 1, 4)  # 2 x 2, 1 x 4, 4 x 1 meshes
-CLI_RUNS = ([(a, s) for a in ALGOS for s in LAYOUTS] if os.environ.get("NBLC_SHARDING_CLI") == "all"
+_ALGOS = os.environ.get("NBLC_SHARDING_CLI", "")  # "all", or algorithms by comma: each on every layout
+CLI_RUNS = ([(a, s) for a in (ALGOS if _ALGOS == "all" else _ALGOS.split(",")) for s in LAYOUTS] if _ALGOS
             else [("ppo", 2)])
 MP_RUN = ("ppo", 2)
 
@@ -109,7 +111,7 @@ def four_devices(tmp_path_factory):
     root = tmp_path_factory.mktemp("four-devices")
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"}
     out = subprocess.run([sys.executable, "-c", SCRIPT, str(root), json.dumps(TINY), json.dumps(CLI_RUNS)],
-                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900 + 300 * len(CLI_RUNS))
     assert out.returncode == 0, out.stderr[-3000:]
     return root, out.stdout
 
