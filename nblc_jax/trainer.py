@@ -18,7 +18,7 @@ into the module-level stages. One iteration (all inside jit, vmappable over seed
      one gradient step on all networks per minibatch; L_PPO uses log-probs of the stored a_raw.
   5. `update.count_totals`; the observation statistics absorb this rollout's observations
      (after the update, so the data of an iteration is collected and trained on under the same
-     normalisation).
+     normalisation); `finite_checks` records where a number first went non-finite (`Health`).
 
 Every `iters_per_eval` iterations (`run_chunk`) an evaluation (`rollout.evaluate`); with
 `keep_best` each seed keeps the parameters of its best evaluation (`Best`,
