@@ -4,7 +4,9 @@
                      `lagrange_step`), flattened to the update's batch of T E rows;
   `refresh_buffers`  the learned barrier's training data take in this rollout's states;
   `update_epochs`    `num_epochs` shuffled passes of `num_minibatches` gradient steps on the
-                     joint loss (paper Eq. 7, `losses.joint_loss`), then on L_PPO alone;
+                     joint loss (paper Eq. 7, `losses.joint_loss`), then on L_PPO alone,
+                     with the loss terms of its first step that met a non-finite number
+                     (`first_failing_step`);
   `count_totals`     the training counters after the rollout.
 """
 
