@@ -195,3 +195,17 @@ def test_keep_best_puts_a_violation_free_evaluation_first_where_asked():
                                  totals=SimpleNamespace(env_steps=jnp.asarray(i)), iteration=jnp.asarray(i), best=best)
             best = keep_best(parts, ts, e)
         assert evaluations[int(best.params["name"])][0] == kept, (first_key, int(best.params["name"]))
+
+
+def test_first_failing_step_names_what_went_non_finite_first():
+    """Metrics stacked over 2 epochs x 3 minibatches: the gradient norm is NaN from step 4 on
+    (epoch 1, minibatch 0), the loss from step 5 on: the first failing step names the gradient."""
+    from nblc_jax.update import first_failing_step
+
+    nan = jnp.nan
+    metrics = {"ppo/policy_loss": jnp.array([[1.0, 1.0, 1.0], [1.0, nan, nan]]),
+               "update/grad_norm": jnp.array([[0.5, 0.5, 0.5], [nan, nan, nan]])}
+    failed, flags = first_failing_step(metrics)
+    assert bool(failed) and bool(flags["update/grad_norm"]) and not bool(flags["ppo/policy_loss"])
+    failed, flags = first_failing_step({k: jnp.ones((2, 3)) for k in metrics})
+    assert not bool(failed) and not any(bool(v) for v in flags.values())
