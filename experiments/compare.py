@@ -185,7 +185,7 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    from experiments.run import UsageError, check_counts, check_out, parse_set, set_up_cache
+    from experiments.run import UsageError, check_counts, parse_set, set_up_cache, writable_dir
 
     try:  # the flags first, before jax is imported
         args = build_parser().parse_args(argv)
@@ -217,7 +217,7 @@ def main(argv=None) -> int:
         for a, c in configs.items():
             envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source, c.motion)
         out = args.out or os.path.join("runs", f"compare-{args.env.replace(':', '_')}-{time.strftime('%Y%m%d-%H%M%S')}")
-        check_out(out)
+        writable_dir(out, "--out")
         set_up_cache(args)
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)

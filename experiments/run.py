@@ -148,7 +148,6 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
             raise UsageError(f"--env-kwargs is not valid JSON: {e.msg}") from None
         if not isinstance(env_kwargs, dict):
             raise UsageError("--env-kwargs must be a JSON object")
-    check_counts(args, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
     values: dict[str, Any] = dict(envs.default_overrides(args.env, args.cost_only))
     values["algo"] = DEFAULT_ALGO
     if args.config:
@@ -177,16 +176,10 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
     out = args.out or os.path.join(
         "runs", f"{args.env.replace(':', '_').replace('.', '_')}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
-    check_out(out)
+    writable_dir(out, "--out")  # made here (the runner would), so that a bad --out stops before compiling
     meta = {"env": args.env, "env_kwargs": env_kwargs, "seeds": seeds, "seed": args.seed,
             "out": out, "checkpoint_every": args.checkpoint_every, "cost_only": args.cost_only}
     return env, config, meta
-
-
-def check_out(out: str) -> None:
-    """Makes the run directory (the runner would), so that an unusable --out is a usage error
-    before anything compiles."""
-    writable_dir(out, "--out")
 
 
 def _is_main() -> bool:
@@ -208,6 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.heartbeat_timeout is not None and (not args.distributed or args.heartbeat_timeout < 1):
             raise UsageError("--heartbeat-timeout needs --distributed and a value >= 1")
+        if not args.resume:
+            check_counts(args, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
     except UsageError as e:
         return _usage_error(e)
     from nblc_jax.multihost import DistributedError, initialize
