@@ -104,6 +104,8 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
         if args.episodes < 1:
             raise UsageError(f"--episodes={args.episodes}: must be >= 1")
+        if args.seed < 0:
+            raise UsageError(f"--seed={args.seed}: must be >= 0")
         if args.out is not None and os.path.isdir(args.out):
             raise UsageError(f"--out {args.out}: is a directory; give the picture's file name")
     except UsageError as e:

@@ -83,10 +83,12 @@ COMPARE_BAD_INPUT = {
     "--compile-cache": [(["--compile-cache=/proc/nope"], "cannot create it")],
     "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument")],
 }
-# `python -m experiments.evaluate RUN_DIR` ({run}: a finished two-seed run) and `certcheck`.
+# `python -m experiments.evaluate RUN_DIR` ({run}: a run directory without a checkpoint yet) and
+# `certcheck`.
 EVALUATE_BAD_INPUT = {
     "--episodes": [(["{run}", "--episodes=0"], "--episodes=0: must be >= 1"), (["{run}", "--episodes=abc"], "invalid int value")],
-    "--seed": [(["{run}", "--seed=2"], "--seed=2: the run has seeds 0..1"), (["/nonexistent"], "no run.json there")],
+    "--seed": [(["{run}", "--seed=-1"], "--seed=-1: must be >= 0"), (["/nonexistent"], "no run.json there"),
+               (["{run}"], "has no checkpoint yet")],
     "--out": [(["{run}", "--out=/tmp"], "--out /tmp: is a directory")],
 }
 CERTCHECK_BAD_INPUT = {
@@ -129,8 +131,12 @@ def test_every_flag_is_in_the_table(module):
     assert flags == set(TABLES[module])
 
 
-def test_bad_input_gives_one_line_and_exit_code_2(tmp_path, finished_run):
-    where = lambda a: a.replace("{out}", str(tmp_path / "run")).replace("{run}", str(finished_run[0]))  # noqa: E731
+def test_bad_input_gives_one_line_and_exit_code_2(tmp_path):
+    started = tmp_path / "started"  # what a run leaves before its first checkpoint
+    started.mkdir()
+    (started / "run.json").write_text(json.dumps({"env": "unicycle", "env_kwargs": {}, "seeds": 2, "seed": 0}))
+    (started / "config.json").write_text(json.dumps({"algo": "ppo"}))
+    where = lambda a: a.replace("{out}", str(tmp_path / "run")).replace("{run}", str(started))  # noqa: E731
     cases = [(module, [where(a) for a in BASE[module] + args], message)
              for module, table in TABLES.items() for rows in table.values() for args, message in rows]
     res = subprocess.run([sys.executable, "-c", TABLE_RUNNER, json.dumps([[m, a] for m, a, _ in cases])],
