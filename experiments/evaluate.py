@@ -131,7 +131,7 @@ def main(argv=None) -> int:
         ckpt = Checkpointer(os.path.join(args.run_dir, "checkpoints"))
         if ckpt.latest_step() is None:
             raise UsageError(f"{args.run_dir} has no checkpoint yet")
-        if not 0 <= args.seed < int(meta["seeds"]):
+        if args.seed >= int(meta["seeds"]):  # (>= 0 checked with the flags)
             raise UsageError(f"--seed={args.seed}: the run has seeds 0..{int(meta['seeds']) - 1}")
     except (UsageError, ConfigError, envs.EnvError) as e:
         print(f"error: {e}", file=sys.stderr)
