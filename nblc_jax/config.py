@@ -26,6 +26,7 @@ FILTER_MODES = ("project", "reject")
 CERT_SOURCES = ("auto", "model", "experience")
 MOTIONS = ("auto", "continuous", "discrete")
 SWITCHES = ("auto", "on", "off")
+SHUFFLES = ("sort", "feistel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,11 +47,15 @@ class Config:
     keep_best: bool = True
     # keep_best: an evaluation in which no episode violated beats one in which any did (then the
     # order of `metrics.better_evaluation`): the filter's promise as the selection's first key.
-    # Measured on the cost-only tasks (docs/dev-notes.md); not the default
-    keep_best_violation_free: bool = False
+    # auto: on where the barrier is learned from the cost alone (nothing certifies it but the
+    # evaluations), off otherwise; on | off
+    keep_best_violation_free: str = "auto"
     # ---- PPO
     num_minibatches: int = 8
     num_epochs: int = 4
+    # the epochs' shuffles: sort (jax.random.permutation) | feistel (nblc_jax.permutation: a
+    # keyed bijection, no sort; faster on CPU, other draws, so other results than sort's)
+    shuffle: str = "sort"
     learning_rate: float = 3e-4
     # the PPO learning rate falls linearly to this fraction of itself over training (1: constant)
     lr_end_fraction: float = 1.0
@@ -170,6 +175,8 @@ class Config:
         _choice("cert_source", self.cert_source, CERT_SOURCES)
         _choice("motion", self.motion, MOTIONS)
         _choice("lagrangian", self.lagrangian, SWITCHES)
+        _choice("keep_best_violation_free", self.keep_best_violation_free, SWITCHES)
+        _choice("shuffle", self.shuffle, SHUFFLES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",

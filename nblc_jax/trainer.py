@@ -162,7 +162,7 @@ def iteration(parts: Parts, ts: TrainState) -> TrainState:
     env_carry, traj = collect(parts, ts, k_roll)
     flat, lagrange = advantages(parts, ts, traj)
     lagrange_value = lagrange.value if spec.lagrangian else jnp.zeros(())
-    perms, k_mb = shuffles(k_sgd, config.num_epochs, traj.cost.size)
+    perms, k_mb = shuffles(k_sgd, config.num_epochs, traj.cost.size, config.shuffle)
     bufs = refresh_buffers(parts, ts, traj, flat, perms[0], k_rep)
     params, opt_state, metrics, loss_flags = update_epochs(parts, ts, flat, perms, k_mb, bufs, k_rep, lagrange_value)
     if parts.experience:  # what arms the filter (`arm_accuracy`)
@@ -220,11 +220,18 @@ def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True
     cost_limit = parts.config.cost_limit if parts.spec.needs_cost else None
     ret, cost, clean = jnp.mean(ev["return"]), jnp.mean(ev["cost"]), jnp.all(ev["cost_steps"] == 0)
     wins = better_evaluation(ret, cost, ts.best.ret, ts.best.cost, cost_limit)
-    if parts.config.keep_best_violation_free:
+    if violation_free_first(parts):
         wins = jnp.where(clean != ts.best.violation_free, clean, wins)
     wins = wins & (ts.iteration >= settled_from) & candidate
     new = Best(ts.params, ts.obs_stats, filter_view(parts, ts.cert_buffers), ret, cost, ts.totals.env_steps, clean)
     return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
+
+
+def violation_free_first(parts: Parts) -> bool:
+    """Whether keep_best ranks a violation-free evaluation first (`keep_best_violation_free`;
+    auto: where the barrier is learned from the cost alone)."""
+    mode = parts.config.keep_best_violation_free
+    return parts.experience if mode == "auto" else mode == "on"
 
 
 def close_chunk(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True) -> tuple[TrainState, ChunkMetrics]:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from nblc_jax import losses
+from nblc_jax import losses, permutation
 from nblc_jax.experience import cost_labels
 from nblc_jax.optimisers import apply_grads, split_params, step_certs
 from nblc_jax.param_keys import BARRIER, COST_VALUE, VALUE
@@ -111,12 +111,13 @@ def refresh_buffers(parts: Parts, ts: TrainState, traj: Transition, flat: Batch,
 
 
 # ---------------------------------------------------------------------------- update epochs
-def shuffles(key: Array, num_epochs: int, batch: int) -> tuple[Array, Array]:
+def shuffles(key: Array, num_epochs: int, batch: int, method: str = "sort") -> tuple[Array, Array]:
     """One shuffle of the batch per epoch, drawn up front: (permutations (num_epochs, batch),
-    the epochs' minibatch keys (num_epochs, 2))."""
+    the epochs' minibatch keys (num_epochs, 2)). method: `Config.shuffle`."""
     epoch_keys = jax.random.split(key, num_epochs)
     k_perm, k_mb = jnp.moveaxis(jax.vmap(jax.random.split)(epoch_keys), 1, 0)
-    return jax.vmap(lambda k: jax.random.permutation(k, batch))(k_perm), k_mb
+    permute = jax.random.permutation if method == "sort" else permutation.permutation
+    return jax.vmap(lambda k: permute(k, batch))(k_perm), k_mb
 
 
 def barrier_steps(parts: Parts, params, opt_state, bufs, key: Array):

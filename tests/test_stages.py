@@ -8,11 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 from brax.envs.base import State
 from conftest import tiny_config
 
 from envs.unicycle import Unicycle
-from nblc_jax import losses
+from nblc_jax import losses, permutation
 from nblc_jax.filter import ROLLOUT_KEYS
 from nblc_jax.normalizer import init_stats
 from nblc_jax.param_keys import COST_VALUE, VALUE
@@ -123,8 +124,9 @@ def test_lagrange_step_ascends_on_the_finished_episodes_cost():
     np.testing.assert_allclose([down.value, down.episode_cost], [0.0, 7.0])
 
 
-def test_shuffles_and_an_epoch_visit_every_row_once_in_the_shuffled_order():
-    perms, k_mb = shuffles(jax.random.PRNGKey(0), 3, 12)
+@pytest.mark.parametrize("method", ["sort", "feistel"])
+def test_shuffles_and_an_epoch_visit_every_row_once_in_the_shuffled_order(method):
+    perms, k_mb = shuffles(jax.random.PRNGKey(0), 3, 12, method)
     assert perms.shape == (3, 12) and k_mb.shape[0] == 3
     for p in np.asarray(perms):
         np.testing.assert_array_equal(np.sort(p), np.arange(12))
@@ -139,6 +141,20 @@ def test_shuffles_and_an_epoch_visit_every_row_once_in_the_shuffled_order():
     n, seen = epoch(step, 4, flat, 0, (perms[0], k_mb[0]))
     assert int(n) == 4
     np.testing.assert_array_equal(np.asarray(seen).reshape(-1), np.asarray(perms[0], np.float32))
+
+
+def test_the_feistel_permutation_is_a_permutation_and_looks_uniform():
+    """Every n (powers of two and not): each of 0..n-1 once, jitted or not; over keys, each
+    value lands in each position about equally often (chi-square, 5 x 5 cells)."""
+    for n in (1, 2, 3, 7, 64, 1000, 8192, 8193):
+        for fn in (permutation.permutation, jax.jit(permutation.permutation, static_argnums=1)):
+            np.testing.assert_array_equal(np.sort(np.asarray(fn(jax.random.PRNGKey(n), n))), np.arange(n))
+    perms = np.asarray(jax.vmap(lambda k: permutation.permutation(k, 5))(jax.random.split(jax.random.PRNGKey(0), 5000)))
+    counts = np.stack([np.bincount(perms[:, j], minlength=5) for j in range(5)])
+    chi2 = ((counts - 1000.0) ** 2 / 1000.0).sum()
+    assert chi2 < 50.0, counts  # 16 degrees of freedom: P(chi2 > 50) ~ 2e-5 for a uniform draw
+    with pytest.raises(ValueError):
+        permutation.permutation(jax.random.PRNGKey(0), 0)
 
 
 def test_advantages_of_built_parts_are_gae_of_the_value_nets():
@@ -178,23 +194,25 @@ def test_keep_best_puts_a_violation_free_evaluation_first_where_asked():
     over A and stays (C's return is lower); with keep_best_violation_free, B cannot beat the
     violation-free A, and C (violation-free, higher return than A) wins."""
     from nblc_jax.train_state import Best
-    from nblc_jax.trainer import keep_best
+    from nblc_jax.trainer import filter_view, keep_best
 
     def ev(ret, costs):
         costs = jnp.asarray(costs, jnp.float32)
         return {"return": jnp.full(4, float(ret)), "cost": costs, "cost_steps": (costs > 0).astype(jnp.int32)}
 
     evaluations = [("A", ev(5, [0, 0, 0, 0])), ("B", ev(9, [1, 0, 0, 0])), ("C", ev(7, [0, 0, 0, 0]))]
-    for first_key, kept in ((False, "B"), (True, "C")):
+    cases = [("off", False, "B"), ("on", False, "C"), ("auto", False, "B"), ("auto", True, "C")]
+    for first_key, experience, kept in cases:  # auto: on for a barrier learned from the cost
         parts = SimpleNamespace(config=SimpleNamespace(cost_limit=1.0, keep_best_violation_free=first_key),
-                                spec=SimpleNamespace(lyapunov="hard", needs_cost=True), experience=False, warmup_iters=0)
-        best = Best({"name": jnp.asarray(-1)}, None, None, jnp.asarray(-jnp.inf), jnp.asarray(jnp.inf),
-                    jnp.asarray(0), jnp.asarray(False))
+                                spec=SimpleNamespace(lyapunov="hard", needs_cost=True), experience=experience, warmup_iters=0)
+        bufs = SimpleNamespace(stats=jnp.zeros(()), unsafe_seen=jnp.asarray(True), accuracy=jnp.ones(()))
+        best = Best({"name": jnp.asarray(-1)}, None, filter_view(parts, bufs), jnp.asarray(-jnp.inf),
+                    jnp.asarray(jnp.inf), jnp.asarray(0), jnp.asarray(False))
         for i, (name, e) in enumerate(evaluations):
-            ts = SimpleNamespace(params={"name": jnp.asarray(i)}, obs_stats=None, cert_buffers=None,
+            ts = SimpleNamespace(params={"name": jnp.asarray(i)}, obs_stats=None, cert_buffers=bufs,
                                  totals=SimpleNamespace(env_steps=jnp.asarray(i)), iteration=jnp.asarray(i), best=best)
             best = keep_best(parts, ts, e)
-        assert evaluations[int(best.params["name"])][0] == kept, (first_key, int(best.params["name"]))
+        assert evaluations[int(best.params["name"])][0] == kept, (first_key, experience, int(best.params["name"]))
 
 
 def test_first_failing_step_names_what_went_non_finite_first():
