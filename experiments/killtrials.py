@@ -18,7 +18,6 @@ run differs or fails to resume.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -39,6 +38,7 @@ TINY_FLAGS = [
 ]
 TINY_RUN = ["--env=unicycle", "--algo=nblc", "--seeds=2", *TINY_FLAGS]
 TIMINGS = ("wall_s", "compile_s", "train_s", "train_env_steps_per_s")
+WALL_COLUMNS = ("wall_s", "process_s")  # curves.csv's clocks
 
 
 def _run(args, **kw):
@@ -53,9 +53,9 @@ def summary_without_timings(out):
 
 
 def curves_without_wall(out):
-    """A run directory's curves.csv rows without their wall-clock column."""
+    """A run directory's curves.csv rows without their wall-clock columns."""
     with open(os.path.join(out, "curves.csv")) as f:
-        return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+        return [{k: v for k, v in r.items() if k not in WALL_COLUMNS} for r in csv.DictReader(f)]
 
 
 def _seeds(out) -> int:
@@ -119,20 +119,52 @@ def _kill_after(proc, when, poll=0.02) -> bool:
     return False
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    run_args = argv[argv.index("--") + 1:] if "--" in argv else TINY_RUN
-    own = argv[:argv.index("--")] if "--" in argv else argv
-    p = argparse.ArgumentParser(prog="python -m experiments.killtrials", description=__doc__.split("\n\n")[0])
+def build_parser():
+    from experiments.run import Parser
+
+    p = Parser(prog="python -m experiments.killtrials", description=__doc__.split("\n\n")[0])
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--seed", type=int, default=0, help="seed of the kill moments")
     p.add_argument("--out", default=None, help="directory for the runs (default: a temporary one)")
     p.add_argument("--rename-trials", type=int, default=4,
                    help="more trials, each killed at the rename that completes a random checkpoint, "
                         "just before or just after it (alternately)")
-    args = p.parse_args(own)
-    if any(a.startswith("--out") or a.startswith("--resume") for a in run_args):
-        print("error: give the run's arguments without --out or --resume", file=sys.stderr)
+    return p
+
+
+OWN_RUN_FLAGS = ("--out", "--resume", "--compile-cache", "--no-compile-cache")  # killtrials sets these
+
+
+def check_run_args(run_args) -> None:
+    """The run's arguments as `experiments.run` checks its flags (no jax); raises UsageError."""
+    from experiments.run import UsageError, check_counts
+    from experiments.run import build_parser as run_parser
+
+    if any(a.split("=")[0] in OWN_RUN_FLAGS for a in run_args):
+        raise UsageError(f"give the run's arguments without {', '.join(OWN_RUN_FLAGS)}")
+    try:
+        run = run_parser().parse_args(run_args)
+        check_counts(run, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
+    except UsageError as e:
+        raise UsageError(f"the run's arguments: {e}") from None
+
+
+def main(argv=None) -> int:
+    from experiments.run import UsageError, writable_dir
+
+    argv = sys.argv[1:] if argv is None else argv
+    run_args = argv[argv.index("--") + 1:] if "--" in argv else TINY_RUN
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    try:
+        args = build_parser().parse_args(own)
+        for name in ("trials", "rename_trials"):
+            if getattr(args, name) < 0:
+                raise UsageError(f"--{name.replace('_', '-')}={getattr(args, name)}: must be >= 0")
+        check_run_args(run_args)
+        if args.out is not None:
+            writable_dir(args.out, "--out")
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     root = args.out or tempfile.mkdtemp(prefix="nblc-kills-")
     cache = os.path.join(root, "jax-cache")
@@ -142,6 +174,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     res = _run([*run_args, f"--out={ref}", "--quiet", "--no-compile-cache"])
     span = time.perf_counter() - t0
+    if res.returncode == 2:  # bad input the flags alone did not show (an unknown env, say): its one line
+        print(res.stderr.strip().splitlines()[-1] if res.stderr.strip() else "error: the reference run: bad input",
+              file=sys.stderr)
+        return 2
     if res.returncode != 0:
         print(f"error: the reference run failed:\n{res.stderr.strip()[-2000:]}", file=sys.stderr)
         return 1

@@ -25,6 +25,20 @@ from typing import Any, Sequence
 
 DEFAULT_ALGO = "nblc"
 DEFAULT_SEEDS = 5
+_IMPORTED = time.perf_counter()  # process_age's fallback where /proc is not there
+
+
+def process_age() -> float:
+    """Seconds since this process started: on Linux from the kernel's start time of the process
+    (/proc/self/stat, in clock ticks of 10 ms, against CLOCK_BOOTTIME), so interpreter start-up
+    and every import are counted; elsewhere since this module was imported."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        start = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22 of proc(5): starttime
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.perf_counter() - _IMPORTED
 
 
 class UsageError(Exception):
@@ -114,12 +128,12 @@ def parse_set(items: Sequence[str], what: str = "--set") -> dict[str, Any]:
 
 def check_counts(args, names: Sequence[str]) -> None:
     """The count flags `names` (attributes of args, None where not given) are >= 1, and the
-    base seed is one PRNGKey takes; raises UsageError."""
+    base seed, where the command has one, is one PRNGKey takes; raises UsageError."""
     for name in names:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UsageError(f"--{name.replace('_', '-')}={value}: must be >= 1")
-    if not 0 <= args.seed < 2**32:
+    if hasattr(args, "seed") and not 0 <= args.seed < 2**32:
         raise UsageError(f"--seed={args.seed}: must be in [0, 2**32 - 1]")
 
 

@@ -39,14 +39,19 @@ from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import jit
 
+from experiments.run import process_age
+
 CERT_SOURCE_NOTE = {
     "model": "labelled by the env's model (constraint, backup policy), pretrained before the first step",
     "experience": "learned from experience (cost signal only), enforced through the env's own step",
 }
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
+# wall_s: seconds since the run started (its clock starts before compiling and carries over a
+# --resume); process_s: seconds since this process started (run.process_age: interpreter start-up,
+# imports and compilation included), what `bench time-to-safe` reads.
 CURVE_FIELDS = [
-    "seed", "eval_index", "env_steps", "wall_s", "eval_return_mean", "eval_return_std",
+    "seed", "eval_index", "env_steps", "wall_s", "process_s", "eval_return_mean", "eval_return_std",
     "eval_violation_rate", "eval_goal_reach_rate", "eval_episodes_with_violation",
     "eval_reward_to_constraint",
     "train_violation_rate", "train_episode_return", "train_episodes", "intervention_rate",
@@ -177,13 +182,14 @@ class Run:
 
     # ------------------------------------------------------------------ rows
     def _rows(self, m, prev_totals, index: int, wall: float) -> list[dict[str, Any]]:
-        rows = []
+        rows, age = [], process_age()
         delta = M.totals_delta(m.totals, prev_totals) if prev_totals is not None else None
         for i in range(self.seeds):
             ev = M.eval_summary(_seed_slice(m.eval, i), self.has_goal)
             row = {
                 "seed": i, "eval_index": index, "env_steps": int(m.totals.env_steps[i]),
-                "wall_s": round(wall, 3), "eval_return_mean": ev["episode_return_mean"],
+                "wall_s": round(wall, 3), "process_s": round(age, 3),
+                "eval_return_mean": ev["episode_return_mean"],
                 "eval_return_std": ev["episode_return_std"],
                 "eval_violation_rate": ev["violation_rate"],
                 "eval_goal_reach_rate": ev["goal_reach_rate"],
