@@ -1,4 +1,4 @@
-"""Throughput benchmarks, printed as a table and written as JSON. Never a timed unit test.
+"""Benchmarks, throughput and time to a safe policy, printed as tables and written as JSON. Never a timed unit test.
 
     python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
         our PPO against Brax's own PPO trainer, same env and settings, side by side;
@@ -15,12 +15,24 @@
         this machine, `experiments.launch`), each with --cpu-devices CPU devices;
     python -m experiments.bench seeds [--env=unicycle] [--num-envs=4096] [--seeds=1,8,32]
         S seeds vmapped with E envs each against one seed with S*E envs, and whether device
-        memory grows with the number of training chunks.
+        memory grows with the number of training chunks;
+    python -m experiments.bench time-to-safe [--env=unicycle,cartpole,...] [--algos=nblc,ppo_lag,brax_ppo]
+            [--seeds=5] [--total-steps=N] [--num-evals=K]
+        per task (default every registered one) and contender, the wall clock from process start
+        to the first evaluation at the bar, compile included: no evaluation violation on any
+        seed and, on a task with a goal, goal reach >= 0.99 on every seed, on a task without
+        one, eval return >= metrics.common_bar of the contenders' final returns (0.9 R*). Each
+        contender trains in a fresh process, one at a time, compile cache off: ours through
+        `experiments.run --no-compile-cache` (the time from curves.csv's process_s), Brax's PPO
+        trainer at our ppo config's settings one process per seed. Also reported: env steps at
+        the bar, each seed's own time, the time to the same return bar safe or not, compile
+        seconds and the whole process's wall.
 
-Timings exclude compilation: ours is compiled ahead of time, and Brax's clock starts at its
-first progress callback (after its first evaluation, which includes its compilation). Both then
-run the same number of evaluations of the same size, so evaluation work is included equally.
-Repeats alternate between the contenders so that drifts in machine load hit all of them.
+The throughput suites' timings exclude compilation: ours is compiled ahead of time, and Brax's
+clock starts at its first progress callback (after its first evaluation, which includes its
+compilation). Both then run the same number of evaluations of the same size, so evaluation work
+is included equally. Repeats alternate between the contenders so that drifts in machine load
+hit all of them.
 """
 
 from __future__ import annotations
@@ -28,19 +40,23 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
+from typing import TYPE_CHECKING
 
-import jax
-import numpy as np
+if TYPE_CHECKING:
+    from nblc_jax.config import Config
 
-from nblc_jax import multihost, sharding
-from nblc_jax.config import Config
-from nblc_jax.trainer import SEED_AXES, make_trainer
-from nblc_jax.xla_options import jit  # jax.jit with the options a run compiles with
+# jax and the trainer are imported inside the functions that use them (`jit` there is jax.jit
+# with the options a run compiles with, nblc_jax.xla_options.jit): bad flags are answered before
+# jax is imported, and `time-to-safe`'s own process never starts an accelerator's backend.
+
 
 def _envs():
     """The `envs` package, imported on first use: its modules hold arrays, which start JAX's
@@ -62,6 +78,8 @@ BRAX_NETS = dict(policy_hidden=(32, 32, 32, 32), value_hidden=(256,) * 5, activa
 
 
 def ours_config(s: dict, total_steps: int, episode_length: int, num_evals: int, num_eval_envs: int) -> Config:
+    from nblc_jax.config import Config
+
     steps_per_iter = s["batch_size"] * s["num_minibatches"] * s["unroll_length"]
     return Config(
         algo="ppo", total_env_steps=total_steps, num_envs=s["num_envs"],
@@ -75,6 +93,12 @@ def ours_config(s: dict, total_steps: int, episode_length: int, num_evals: int, 
 
 
 def run_ours(env, cfg: Config, seed: int) -> dict:
+    import jax
+    import numpy as np
+
+    from nblc_jax.trainer import make_trainer
+    from nblc_jax.xla_options import jit
+
     tr = make_trainer(cfg, env)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
@@ -126,6 +150,8 @@ SCALE = dict(unroll_steps=80, num_minibatches=32, num_epochs=4)  # per iteration
 
 def scale_config(env_name: str, algo: str, num_envs: int, iters: int) -> Config:
     """Our config for one env count: 80 steps per env per iteration, 32 minibatches, 4 epochs."""
+    from nblc_jax.config import Config
+
     return Config.from_dict({
         **_envs().default_overrides(env_name), **BRAX_SETTINGS_GPU, "algo": algo, "num_envs": num_envs,
         "unroll_length": SCALE["unroll_steps"], "num_minibatches": SCALE["num_minibatches"],
@@ -149,6 +175,10 @@ def compiled_stats(compiled) -> dict:
 def time_program(fn, state, repeats: int, shardings=None) -> tuple[list[float], dict]:
     """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls.
     shardings: the state's, pinned on input and output (a mesh's placement kept fixed)."""
+    import jax
+
+    from nblc_jax.xla_options import jit
+
     t0 = time.perf_counter()
     pin = {} if shardings is None else {"in_shardings": (shardings,), "out_shardings": shardings}
     compiled = jit(fn, **pin).lower(state).compile()
@@ -167,6 +197,12 @@ def time_program(fn, state, repeats: int, shardings=None) -> tuple[list[float], 
 def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) -> dict:
     """env-steps/s of whole chunks (iterations + one evaluation), `seeds` vmapped, over the
     devices of `mesh` (default: one device, unsharded)."""
+    import jax
+
+    from nblc_jax import sharding
+    from nblc_jax.trainer import SEED_AXES, make_trainer
+    from nblc_jax.xla_options import jit
+
     tr = make_trainer(cfg, env, mesh)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     if mesh is not None:
@@ -183,6 +219,11 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
 
 def measure_rollout(env, cfg: Config, repeats: int) -> dict:
     """env-steps/s of rollouts alone: env step, policy forward and (if the algo has one) filter."""
+    import jax
+
+    from nblc_jax.trainer import make_trainer
+    from nblc_jax.xla_options import jit
+
     tr = make_trainer(cfg, env)
     ts = jit(tr.init)(jax.random.PRNGKey(0))
 
@@ -260,6 +301,10 @@ def bench_devices(args) -> dict:
     1, 2, 4, 8 devices, envs sharded over a (1 x n) mesh. Efficiency = rate(n) / (n rate(1)),
     env-steps/s on n devices against n times one device's: for weak scaling at n times the
     envs, for strong scaling (the largest total throughout) the speedup over n."""
+    import jax
+
+    from nblc_jax import sharding
+
     env = _envs().make(args.env)
     E = int(args.num_envs_list.split(",")[0])
     counts = [n for n in (1, 2, 4, 8) if n <= len(jax.devices())]
@@ -283,6 +328,10 @@ def bench_devices(args) -> dict:
 def bench_devices_one(args) -> dict:
     """One row of the weak scaling over processes, measured inside the group (`--distributed`):
     envs sharded over every device of every process, `num_envs` per device."""
+    import jax
+
+    from nblc_jax import sharding
+
     env = _envs().make(args.env)
     n, E = len(jax.devices()), int(args.num_envs_list.split(",")[0])
     cfg = scale_config(args.env, args.algos.split(",")[0], E * n, args.iters)
@@ -323,6 +372,11 @@ def bench_processes(args) -> dict:
 
 def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
     """Peak device bytes after one chunk and after `chunks` chunks of the same compiled program."""
+    import jax
+
+    from nblc_jax.trainer import make_trainer
+    from nblc_jax.xla_options import jit
+
     tr = make_trainer(cfg, env)
     ts = jit(tr.init)(jax.random.PRNGKey(0))
     chunk = jit(tr.run_chunk).lower(ts).compile()
@@ -345,6 +399,8 @@ def memory_growth(env, cfg: Config, chunks: int = 6) -> dict:
 
 
 def machine() -> dict:
+    import jax
+
     return {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
             "jax": jax.__version__, "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
             "cpu": _cpu_model(), "cpu_count": os.cpu_count()}
@@ -377,13 +433,10 @@ def bench_brax(args) -> dict:
 def _contender(label: str) -> dict:
     """Config values of an `--algos` entry: "nblc", or "nblc@key=value@key=value" (values as
     `--set` reads them) to time one algorithm under other settings beside itself."""
-    from experiments.run import UsageError, parse_set
+    from experiments.run import parse_set
 
     algo, *sets = label.split("@")
-    try:
-        return {"algo": algo, **parse_set(sets, f"--algos entry {label!r}")}
-    except UsageError as e:
-        raise SystemExit(f"error: {e}") from None
+    return {"algo": algo, **parse_set(sets, f"--algos entry {label!r}")}  # UsageError for a bad one
 
 
 def bench_algos(args) -> dict:
@@ -393,6 +446,13 @@ def bench_algos(args) -> dict:
     `--iters=N` times N iterations from the start instead. init (parameters, the certificate
     buffers and the barrier's pretraining) is timed once and reported apart.
     """
+    import jax
+
+    from nblc_jax import sharding
+    from nblc_jax.config import Config
+    from nblc_jax.trainer import SEED_AXES, make_trainer
+    from nblc_jax.xla_options import jit
+
     env = _envs().make(args.env)
     if args.cost_only:  # what ppo sees is the same; nblc learns its barrier from experience
         env = _envs().cost_only(env)
@@ -438,6 +498,300 @@ def bench_algos(args) -> dict:
             "init_s": {a: compiled[a][4] for a in algos}, "runs": rows}
 
 
+# ---------------------------------------------------------------------------- time-to-safe
+TIME_TO_SAFE_ALGOS = "nblc,ppo_lag,brax_ppo"
+BRAX_PPO = "brax_ppo"  # Brax's own PPO trainer (brax.training.agents.ppo), a time-to-safe contender
+REACH_BAR = 0.99  # goal reach of the bar, on a task with a goal
+RETURN_FRACTION = 0.9  # the return bar: metrics.common_bar of the contenders' final returns
+# A Brax contender's process: Brax's PPO on one seed (brax_curve).
+BRAX_CHILD = "import sys; from experiments.bench import brax_curve; sys.exit(brax_curve(*sys.argv[1:]))"
+
+
+def has_goal(curve: dict) -> bool:
+    """Whether a curve records a goal reach rate (NaN throughout on a task without a goal)."""
+    import numpy as np
+
+    return not bool(np.all(np.isnan(np.asarray(curve["eval_goal_reach_rate"], np.float64))))
+
+
+def bar_met(curve: dict, return_bar: float | None, safe: bool = True, goal: bool | None = None):
+    """(seeds, K) booleans: whether each seed's evaluation k meets the bar.
+
+    curve: arrays (seeds, K) in evaluation order: "eval_return_mean", "eval_violation" (0 exactly
+    when no evaluation step of that seed violated: our runs' eval_violation_rate, Brax's mean
+    episode cost), "eval_goal_reach_rate" (NaN on a task without a goal).
+    safe=True, the time-to-safe bar: no evaluation violation and, on a task with a goal, goal
+    reach >= REACH_BAR; on a task without one, eval return >= return_bar instead of the reach.
+    safe=False: eval return >= return_bar alone (the same return, safe or not). NaN never meets it.
+    goal: whether the task has a goal (default: whether this curve records a reach rate).
+    """
+    import numpy as np
+
+    goal = has_goal(curve) if goal is None else goal
+    ret = np.asarray(curve["eval_return_mean"], np.float64)
+    if return_bar is None and not (safe and goal):
+        raise ValueError("a bar on the return needs return_bar")
+    if not safe:
+        return ret >= return_bar
+    ok = np.asarray(curve["eval_violation"], np.float64) == 0
+    if goal:
+        return ok & (np.asarray(curve["eval_goal_reach_rate"], np.float64) >= REACH_BAR)
+    return ok & (ret >= return_bar)
+
+
+def first_at_bar(curve: dict, return_bar: float | None, safe: bool = True, goal: bool | None = None) -> dict:
+    """The first evaluation meeting the bar (`bar_met`) on every seed at once, and on each seed.
+
+    curve: as for bar_met, with "process_s" (seconds since the process that trained the seed
+    started) and "env_steps". Returns {"all_seeds": AT or None, "per_seed": [AT or None, ...]},
+    None where no evaluation meets it ("never"), AT = {"eval_index", "process_s", "env_steps"};
+    all_seeds' process_s is the latest over the seeds at that evaluation (the seeds of one of
+    our runs share a process and a clock; Brax's PPO trains one seed per process).
+    """
+    import numpy as np
+
+    met = bar_met(curve, return_bar, safe, goal)
+    t = np.asarray(curve["process_s"], np.float64)
+    x = np.asarray(curve["env_steps"], np.float64)
+
+    def at(k, seeds):
+        return {"eval_index": int(k), "process_s": float(np.max(t[seeds, k])), "env_steps": int(np.max(x[seeds, k]))}
+
+    per_seed = []
+    for i in range(met.shape[0]):
+        hit = np.flatnonzero(met[i])
+        per_seed.append(at(hit[0], [i]) if hit.size else None)
+    every = np.flatnonzero(met.all(axis=0))
+    return {"all_seeds": at(every[0], slice(None)) if every.size else None, "per_seed": per_seed}
+
+
+def return_bar(curves: dict[str, dict]) -> float:
+    """metrics.common_bar (RETURN_FRACTION) of each contender's final return (its last
+    evaluation, mean over seeds)."""
+    import numpy as np
+
+    from nblc_jax.metrics import common_bar
+
+    finals = {k: float(np.nanmean(np.asarray(c["eval_return_mean"], np.float64)[:, -1])) for k, c in curves.items()}
+    return common_bar(finals, RETURN_FRACTION)
+
+
+def brax_args(cfg) -> dict:
+    """Brax's `ppo.train` arguments for our config `cfg` (ours_config's inverse): per iteration
+    num_envs envs step unroll_length times, the batch is split into num_minibatches and seen
+    num_epochs times; the same losses' coefficients, episode length and evaluation size, the
+    policy's mean evaluated. Brax masks truncated steps out of its advantages where we bootstrap
+    them, and keeps its learning rate constant (our lr_end_fraction is 1 by default)."""
+    from experiments.run import UsageError
+
+    if cfg.num_envs % cfg.num_minibatches:
+        raise UsageError(f"{BRAX_PPO}: num_envs={cfg.num_envs} is not divisible by num_minibatches="
+                         f"{cfg.num_minibatches} (Brax splits the batch by whole envs)")
+    return dict(
+        num_envs=cfg.num_envs, batch_size=cfg.num_envs // cfg.num_minibatches, unroll_length=cfg.unroll_length,
+        num_minibatches=cfg.num_minibatches, num_updates_per_batch=cfg.num_epochs, learning_rate=cfg.learning_rate,
+        entropy_cost=cfg.entropy_coef, discounting=cfg.gamma, reward_scaling=cfg.reward_scaling,
+        clipping_epsilon=cfg.clip_eps, gae_lambda=cfg.gae_lambda, normalize_observations=cfg.normalize_observations,
+        max_grad_norm=cfg.max_grad_norm, normalize_advantage=cfg.normalize_advantage,
+        vf_loss_coefficient=cfg.value_coef, episode_length=cfg.episode_length,
+        num_eval_envs=cfg.num_eval_envs, deterministic_eval=True,
+    )
+
+
+def brax_curve(env_name: str, values: str, seed: str, out: str) -> int:
+    """Brax's PPO trainer on one seed, in a fresh process (`bench time-to-safe`'s Brax contender):
+    our `ppo` config for the task (its defaults, then the JSON object `values`) as Brax's
+    arguments (`brax_args`), compiled afresh (no persistent cache). Writes to `out` after every
+    evaluation {"train_start_s", "rows": [{"process_s", "env_steps", "eval_return_mean",
+    "eval_violation" (the mean episode cost), "eval_goal_reach_rate"}]}, times from process start."""
+    from experiments.run import process_age
+    from nblc_jax.compat import patch_jax_for_brax
+    from nblc_jax.config import Config
+    from nblc_jax.xla_options import use_compilation_cache
+
+    use_compilation_cache(None)  # as the runs' --no-compile-cache: compile everything afresh
+    patch_jax_for_brax()
+    import flax.linen as nn
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as brax_ppo
+
+    envs = _envs()
+    cfg = Config.from_dict({**envs.default_overrides(env_name), **json.loads(values), "algo": "ppo"})
+    env = envs.make(env_name)
+    factory = functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=cfg.policy_hidden,
+                                value_hidden_layer_sizes=cfg.value_hidden, activation=getattr(nn, cfg.activation))
+    result = {"train_start_s": process_age(), "rows": []}
+
+    def progress(step, m):
+        reach = m.get("eval/episode_reached")  # the share of episodes that reached the goal (it ends them)
+        result["rows"].append({
+            "process_s": process_age(), "env_steps": int(step), "eval_return_mean": float(m["eval/episode_reward"]),
+            "eval_violation": float(m.get("eval/episode_cost", math.nan)),
+            "eval_goal_reach_rate": None if reach is None else float(reach)})
+        with open(out + ".tmp", "w") as f:
+            json.dump(result, f)
+        os.replace(out + ".tmp", out)
+
+    brax_ppo.train(environment=env, num_timesteps=cfg.env_steps_per_seed, num_evals=cfg.num_evals + 1,
+                   seed=int(seed), network_factory=factory, progress_fn=progress, **brax_args(cfg))
+    return 0
+
+
+def _last_line(text: str) -> str:
+    """A failed process's message: its last exception line (JAX prints a notice after it), else
+    its last line."""
+    import re
+
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    errors = [line for line in lines if re.match(r"^[A-Za-z_][\w.]*(Error|Exception|Interrupt)\b", line)]
+    return (errors or lines or [""])[-1][:300]
+
+
+def _time_ours(task: str, label: str, args, out: str) -> dict:
+    """One of our algorithms through `experiments.run` in a fresh process, compile cache off."""
+    from experiments.plots import read_curves
+
+    algo, *sets = label.split("@")
+    cmd = [sys.executable, "-m", "experiments.run", f"--env={task}", f"--algo={algo}", f"--out={out}", "--quiet",
+           "--no-compile-cache"]
+    cmd += [f"--seeds={args.seeds}"] if args.seeds else []
+    cmd += [f"--total-steps={args.total_steps}"] if args.total_steps else []
+    cmd += ["--set", f"num_evals={args.num_evals}"] if args.num_evals else []
+    for item in sets:
+        cmd += ["--set", item]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, env=args.child_env)
+    total = time.perf_counter() - t0
+    if res.returncode != 0:
+        return {"error": f"exit {res.returncode}: {_last_line(res.stderr)}", "total_wall_s": total, "command": cmd}
+    with open(os.path.join(out, "summary.json")) as f:
+        summary = json.load(f)
+    c = read_curves(os.path.join(out, "curves.csv"))
+    curve = {"process_s": c["process_s"], "env_steps": c["env_steps"], "eval_return_mean": c["eval_return_mean"],
+             "eval_violation": c["eval_violation_rate"], "eval_goal_reach_rate": c["eval_goal_reach_rate"]}
+    return {"curve": curve, "compile_s": summary["compile_s"], "run_wall_s": summary["wall_s"], "total_wall_s": total,
+            "seeds": summary["seeds"], "command": cmd}
+
+
+def _time_brax(task: str, label: str, args, out: str) -> dict:
+    """Brax's PPO, one fresh process per seed (`brax_curve`), one after the other."""
+    import numpy as np
+
+    from experiments.run import DEFAULT_SEEDS, parse_set
+
+    _, *sets = label.split("@")
+    values = parse_set(sets)
+    if args.total_steps:
+        values["total_env_steps"] = args.total_steps
+    if args.num_evals:
+        values["num_evals"] = args.num_evals
+    os.makedirs(out, exist_ok=True)
+    seeds, compile_s, total = [], [], []
+    for i in range(args.seeds or DEFAULT_SEEDS):
+        path = os.path.join(out, f"seed{i}.json")
+        cmd = [sys.executable, "-c", BRAX_CHILD, task, json.dumps(values), str(i), path]
+        t0 = time.perf_counter()
+        res = subprocess.run(cmd, capture_output=True, text=True, env=args.child_env)
+        total.append(time.perf_counter() - t0)
+        if res.returncode != 0:
+            return {"error": f"seed {i}: exit {res.returncode}: {_last_line(res.stderr)}", "total_wall_s": sum(total),
+                    "command": cmd}
+        with open(path) as f:
+            r = json.load(f)
+        seeds.append(r["rows"])
+        t = [row["process_s"] for row in r["rows"]]
+        # Brax compiles inside its loop (its first two epochs ran far slower than the rest on
+        # the CPU): an estimate, its train() less every epoch at the pace of the fastest one.
+        fastest = min(b - a for a, b in zip(t[1:], t[2:])) if len(t) > 2 else None
+        compile_s.append(None if fastest is None else t[-1] - r["train_start_s"] - (len(t) - 1) * fastest)
+    if len({len(rows) for rows in seeds}) != 1:
+        return {"error": f"the seeds ran {sorted({len(rows) for rows in seeds})} evaluations", "total_wall_s": sum(total)}
+    curve = {k: np.array([[np.nan if row[k] is None else row[k] for row in rows] for rows in seeds], np.float64)
+             for k in ("process_s", "env_steps", "eval_return_mean", "eval_violation", "eval_goal_reach_rate")}
+    return {"curve": curve, "compile_s": compile_s, "total_wall_s": sum(total), "total_wall_s_per_seed": total,
+            "seeds": len(seeds), "command": cmd[:3] + ["TASK", "VALUES", "SEED", "OUT"]}
+
+
+def _score(contenders: dict[str, dict]) -> dict:
+    """The bar for one task over its contenders' curves, and each one's first evaluation at it."""
+    import numpy as np
+
+    curves = {k: r["curve"] for k, r in contenders.items() if "curve" in r}
+    goal = any(has_goal(c) for c in curves.values())
+    bar = return_bar(curves) if curves else None
+    for k, c in curves.items():
+        contenders[k]["to_safe"] = first_at_bar(c, bar, safe=True, goal=goal)
+        contenders[k]["to_return_bar"] = first_at_bar(c, bar, safe=False)
+        contenders[k]["final_return"] = float(np.nanmean(np.asarray(c["eval_return_mean"], np.float64)[:, -1]))
+        contenders[k]["curve"] = {key: [[None if math.isnan(v) else v for v in row] for row in np.asarray(a, np.float64).tolist()]
+                                  for key, a in c.items()}
+    return {"goal": goal, "return_bar": bar, "contenders": contenders}
+
+
+def _seconds(at) -> str:
+    return "never" if at is None else f"{at['process_s']:.1f}"
+
+
+def print_time_to_safe(task: str, scored: dict) -> None:
+    bar = scored["return_bar"]
+    cond = (f"goal reach >= {REACH_BAR}" if scored["goal"] else f"eval return >= {bar:.2f}") + " and no evaluation violation"
+    print(f"\ntime-to-safe on {task} ({cond}; seconds from process start; return bar {bar:.2f}):" if bar is not None
+          else f"\ntime-to-safe on {task}: no contender finished")
+    w = max([12, *(len(k) + 2 for k in scored["contenders"])])
+    print(f"{'contender':<{w}}{'to safe, all seeds':>19}{'env steps':>12}  {'per seed':<26}{'to return bar':>14}"
+          f"{'compile':>9}{'total wall':>12}")
+    for label, r in scored["contenders"].items():
+        if "error" in r:
+            print(f"{label:<{w}}error: {r['error']}")
+            continue
+        safe = r["to_safe"]
+        steps = "-" if safe["all_seeds"] is None else f"{safe['all_seeds']['env_steps']:,}"
+        per = ", ".join(_seconds(a) for a in safe["per_seed"])
+        comp = r["compile_s"] if not isinstance(r["compile_s"], list) else statistics.median(
+            [c for c in r["compile_s"] if c is not None] or [math.nan])
+        print(f"{label:<{w}}{_seconds(safe['all_seeds']):>19}{steps:>12}  {per[:25]:<26}"
+              f"{_seconds(r['to_return_bar']['all_seeds']):>14}{comp:>9.1f}{r['total_wall_s']:>12.1f}")
+
+
+def bench_time_to_safe(args) -> dict:
+    """Per task (--env, a comma list) and contender (--algos): a fresh process trains it (ours
+    through `experiments.run --no-compile-cache`, Brax's PPO through `brax_curve`, one process per
+    seed), one contender at a time, and the first evaluation meeting the bar is read from its
+    curve: seconds from process start (curves.csv's process_s), env steps, compile and total wall."""
+    import shutil
+
+    root = tempfile.mkdtemp(prefix="nblc-time-to-safe-")
+    tasks = {}
+    try:
+        for task in args.env.split(","):
+            contenders = {}
+            for label in args.algos.split(","):
+                print(f"{task} / {label}: training in a fresh process ...", flush=True)
+                out = os.path.join(root, task.replace(":", "_").replace("/", "_"), label.replace("/", "_"))
+                timed = _time_brax if label.split("@")[0] == BRAX_PPO else _time_ours
+                contenders[label] = timed(task, label, args, out)
+                if "error" in contenders[label]:
+                    print(f"  error: {contenders[label]['error']}", flush=True)
+            tasks[task] = _score(contenders)
+            print_time_to_safe(task, tasks[task])
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return {"suite": "time-to-safe", "tasks": tasks,
+            "bar": {"reach": REACH_BAR, "return_fraction": RETURN_FRACTION, "violations": 0,
+                    "on": "every seed at one evaluation (all_seeds); each seed alone (per_seed)"},
+            "compile_cache": "off: our runs with --no-compile-cache, Brax's with jax_compilation_cache_dir None",
+            "machine": _machine_of(args.child_env)}
+
+
+def _machine_of(env: dict) -> dict:
+    """machine() as the contenders' processes see it (this one keeps off the accelerator)."""
+    code = "import json; from experiments.bench import machine; print(json.dumps(machine()))"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        return {"error": _last_line(res.stderr)}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def summarise(result: dict) -> None:
     runs = result["runs"]
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
@@ -451,47 +805,157 @@ def summarise(result: dict) -> None:
     result["median_steps_per_s"] = med
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("suite", choices=["brax", "algos", "scale", "seeds", "devices"])
-    p.add_argument("--env", default=None)
-    p.add_argument("--algos", default="ppo,nblc", help="comma-separated; an entry may carry settings: nblc@cert_extra_steps=0")
+SUITES = ("brax", "algos", "scale", "seeds", "devices", "time-to-safe")
+SCALE_CONTENDERS = ("ceiling", "rollout_filter", "ppo", "nblc", "brax_ppo")
+COUNTS = ("seeds", "total_steps", "num_evals", "eval_envs", "num_envs", "repeats", "iters", "cpu_devices")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from experiments.run import Parser
+
+    p = Parser(prog="python -m experiments.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("suite", choices=SUITES)
+    p.add_argument("--env", default=None, help="the env (default unicycle; brax: brax:inverted_pendulum); "
+                   "time-to-safe: a comma-separated list, default every registered task")
+    p.add_argument("--algos", default=None, help="comma-separated (default ppo,nblc; time-to-safe: "
+                   f"{TIME_TO_SAFE_ALGOS}); an entry may carry settings: nblc@cert_extra_steps=0 (time-to-safe: "
+                   "config values of that contender's runs, e.g. nblc@num_envs=512)")
     p.add_argument("--cost-only", action="store_true", help="algos: the env behind envs.cost_only")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--total-steps", type=int, default=300_000)
-    p.add_argument("--num-evals", type=int, default=5)
+    p.add_argument("--total-steps", type=int, default=None,
+                   help="env steps (brax: default 300,000; time-to-safe: per seed, default the task's budget)")
+    p.add_argument("--num-evals", type=int, default=None,
+                   help="evaluations (brax: default 5; time-to-safe: the runs' num_evals, default the config's)")
     p.add_argument("--eval-envs", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=256)
-    p.add_argument("--seeds", type=int, default=1, help="algos: seeds vmapped in each sample")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="algos: seeds vmapped in each sample (default 1); time-to-safe: seeds per run (default 5)")
     p.add_argument("--iters", type=int, default=None,
                    help="iterations per timed sample (algos: default the whole schedule; others: 10)")
     p.add_argument("--num-envs-list", default="1024,4096,16384,65536", help="scale/seeds: env counts")
     p.add_argument("--seeds-list", default="1,8,32", help="seeds: seed counts")
-    p.add_argument("--contenders", default="ceiling,rollout_filter,ppo,nblc,brax_ppo", help="scale: what to run")
+    p.add_argument("--contenders", default=",".join(SCALE_CONTENDERS), help="scale: what to run")
     p.add_argument("--processes", default=None, help="devices: process counts (weak scaling over processes)")
     p.add_argument("--cpu-devices", type=int, default=1, help="devices --processes: CPU devices per process")
     p.add_argument("--distributed", action="store_true", help=argparse.SUPPRESS)  # one process of a --processes group
     p.add_argument("--out", default=None, help="JSON file for the results")
-    args = p.parse_args(argv)
+    return p
+
+
+def _int_list(value: str, flag: str) -> list[int]:
+    from experiments.run import UsageError
+
+    try:
+        out = [int(x) for x in value.split(",")]
+    except ValueError:
+        out = []
+    if not out or min(out) < 1:
+        raise UsageError(f"{flag}={value}: expected a comma-separated list of integers >= 1")
+    return out
+
+
+def check_flags(args) -> None:
+    """The flags on their own (no jax, no env): counts, lists, which suite a flag is for, --out."""
+    from experiments.run import UsageError, check_counts
+
+    check_counts(args, COUNTS)
+    _int_list(args.num_envs_list, "--num-envs-list")
+    _int_list(args.seeds_list, "--seeds-list")
+    unknown = [c for c in args.contenders.split(",") if c not in SCALE_CONTENDERS]
+    if unknown:
+        raise UsageError(f"unknown --contenders entry {unknown[0]!r}; choose from: {', '.join(SCALE_CONTENDERS)}")
+    if args.processes is not None:
+        _int_list(args.processes, "--processes")
+        if args.suite != "devices" or args.distributed:
+            raise UsageError("--processes is for the devices suite")
+    if args.cost_only and args.suite != "algos":
+        raise UsageError("--cost-only is for the algos suite")
+    if args.env is not None and "," in args.env and args.suite != "time-to-safe":
+        raise UsageError(f"--env={args.env}: the {args.suite} suite takes one env (a list is for time-to-safe)")
+    if args.out is not None:
+        where = os.path.dirname(os.path.abspath(args.out))
+        if os.path.isdir(args.out):
+            raise UsageError(f"--out {args.out}: is a directory; give the JSON file's name")
+        if not os.path.isdir(where):
+            raise UsageError(f"--out {args.out}: directory {where} does not exist")
+        if not os.access(where, os.W_OK):
+            raise UsageError(f"--out {args.out}: directory {where} is not writable")
+
+
+def check_names(args) -> None:
+    """--env and --algos against the registry and the algorithms (imports envs: a backend starts)."""
+    from experiments.run import UsageError
+    from nblc_jax.algos import ALGOS
+    from nblc_jax.config import Config
+
+    envs = _envs()
+    for name in args.env.split(","):
+        if name not in envs.names() and ":" not in name:
+            raise UsageError(f"unknown env {name!r}; choose one of: {', '.join(envs.names())}, brax:NAME, "
+                             "or package.module:ClassOrFactory")
+    if args.suite not in ("algos", "seeds", "devices", "time-to-safe"):
+        return
+    known = [*ALGOS, BRAX_PPO] if args.suite == "time-to-safe" else list(ALGOS)
+    for entry in args.algos.split(","):
+        values = _contender(entry)
+        if values["algo"] not in known:
+            raise UsageError(f"unknown algo {values['algo']!r} in --algos; choose from: {', '.join(known)}")
+        if values["algo"] == BRAX_PPO:
+            values["algo"] = "ppo"  # Brax's PPO takes our ppo's settings (brax_args)
+        for name in args.env.split(","):  # ConfigError for a bad setting, before anything trains
+            cfg = Config.from_dict({**envs.default_overrides(name, args.cost_only), **values})
+            if entry.split("@")[0] == BRAX_PPO:
+                brax_args(cfg)
+
+
+def main(argv=None) -> int:
+    from experiments.run import UsageError
+
+    try:  # the flags first, before jax is imported
+        args = build_parser().parse_args(argv)
+        check_flags(args)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    args.child_env = dict(os.environ)  # time-to-safe's runs: the environment as it came
+    if args.suite == "time-to-safe" and "jax" not in sys.modules:
+        os.environ["JAX_PLATFORMS"] = "cpu"  # this process only checks names: the runs get the accelerator whole
+    from nblc_jax import multihost
+
     if args.distributed:
         multihost.initialize()  # before anything starts the backend
-    args.env = args.env or ("brax:inverted_pendulum" if args.suite == "brax" else "unicycle")
-    if args.seeds < 1 or (args.iters is not None and args.iters < 1):
-        p.error("--seeds and --iters must be >= 1")
+    tts = args.suite == "time-to-safe"
+    args.env = args.env or (",".join(_envs().names()) if tts else "brax:inverted_pendulum" if args.suite == "brax"
+                            else "unicycle")
+    args.algos = args.algos or (TIME_TO_SAFE_ALGOS if tts else "ppo,nblc")
+    if args.suite == "brax":
+        args.total_steps, args.num_evals = args.total_steps or 300_000, args.num_evals or 5
+    if args.suite == "algos":
+        args.seeds = args.seeds or 1
     if args.iters is None and args.suite != "algos":
         args.iters = 10
-    if args.processes is not None and (args.suite != "devices" or args.distributed):
-        p.error("--processes is for the devices suite")
+    from nblc_jax.config import ConfigError
+
     suites = {"brax": bench_brax, "algos": bench_algos, "scale": bench_scale, "seeds": bench_seeds,
-              "devices": bench_processes if args.processes else bench_devices_one if args.distributed else bench_devices}
-    result = suites[args.suite](args)
+              "devices": bench_processes if args.processes else bench_devices_one if args.distributed else bench_devices,
+              "time-to-safe": bench_time_to_safe}
+    try:
+        check_names(args)
+        result = suites[args.suite](args)
+    except (UsageError, ConfigError, _envs().EnvError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
     if "runs" in result:
         summarise(result)
-    result["machine"] = machine()
+    result.setdefault("machine", machine())
     if args.out and multihost.is_main():
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
-    return 0
+    failed = [t for t, r in result.get("tasks", {}).items() for c in r["contenders"].values() if "error" in c]
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ makes the runs (the references). Nothing here goes into the suite: it is for ref
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -26,14 +25,50 @@ RUNS = {
 }
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.samecheck", description=__doc__.split("\n\n")[0])
+def build_parser():
+    from experiments.run import Parser
+
+    p = Parser(prog="python -m experiments.samecheck", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="directory for this tree's runs")
     p.add_argument("--ref", default=None, help="directory of the reference runs to compare with")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="JAX's compilation cache for the runs (default: none, compile afresh)")
     p.add_argument("--only", default=",".join(RUNS), help="comma-separated subset of " + ", ".join(RUNS))
-    args = p.parse_args(argv)
+    return p
+
+
+def check(args) -> None:
+    """Every flag, before any run starts; raises UsageError."""
+    from experiments.run import UsageError, writable_dir
+
+    names = args.only.split(",")
+    unknown = [n for n in names if n not in RUNS]
+    if unknown:
+        raise UsageError(f"unknown --only entry {unknown[0]!r}; choose from: {', '.join(RUNS)}")
+    writable_dir(args.out, "--out")
+    done = [n for n in names if os.path.exists(os.path.join(args.out, n, "curves.csv"))]
+    if done:
+        raise UsageError(f"--out {args.out} already holds run {done[0]}; give another --out")
+    if args.compile_cache is not None:
+        writable_dir(args.compile_cache, "--compile-cache")
+    if args.ref is not None:
+        if not os.path.isdir(args.ref):
+            raise UsageError(f"--ref {args.ref}: not a directory")
+        missing = [n for n in names if not os.path.exists(os.path.join(args.ref, n, "summary.json"))]
+        if missing:
+            raise UsageError(f"--ref {args.ref} has no finished run {missing[0]} (make the references "
+                             "first: the same command without --ref)")
+
+
+def main(argv=None) -> int:
+    from experiments.run import UsageError
+
+    try:
+        args = build_parser().parse_args(argv)
+        check(args)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     cache = [f"--compile-cache={args.compile_cache}"] if args.compile_cache else ["--no-compile-cache"]
     failed = 0
     for name in args.only.split(","):

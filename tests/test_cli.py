@@ -86,9 +86,9 @@ COMPARE_BAD_INPUT = {
 # `python -m experiments.evaluate RUN_DIR` ({run}: a run directory without a checkpoint yet) and
 # `certcheck`.
 EVALUATE_BAD_INPUT = {
+    "run_dir": [(["/nonexistent"], "no run.json there"), (["{run}"], "has no checkpoint yet")],
     "--episodes": [(["{run}", "--episodes=0"], "--episodes=0: must be >= 1"), (["{run}", "--episodes=abc"], "invalid int value")],
-    "--seed": [(["{run}", "--seed=-1"], "--seed=-1: must be >= 0"), (["/nonexistent"], "no run.json there"),
-               (["{run}"], "has no checkpoint yet")],
+    "--seed": [(["{run}", "--seed=-1"], "--seed=-1: must be >= 0")],
     "--out": [(["{run}", "--out=/tmp"], "--out /tmp: is a directory")],
 }
 CERTCHECK_BAD_INPUT = {
@@ -99,14 +99,69 @@ CERTCHECK_BAD_INPUT = {
     "--test-states": [(["--test-states=abc"], "invalid int value")],
     "--set": [(["--set", "gamma=2"], "gamma=2.0: must be in [0, 1]")],
 }
+# `python -m experiments.bench SUITE` (its positional included), `killtrials` (the run's
+# arguments after "--" under a key of their own) and `samecheck`.
+LIST = "expected a comma-separated list of integers >= 1"
+BENCH_BAD_INPUT = {
+    "suite": [(["nope"], "argument suite: invalid choice: 'nope'"), ([], "the following arguments are required: suite")],
+    "--env": [(["algos", "--env=nope"], "unknown env 'nope'; choose one of: cartpole"),
+              (["time-to-safe", "--env=unicycle,nope"], "unknown env 'nope'"),
+              (["scale", "--env=unicycle,cartpole"], "the scale suite takes one env (a list is for time-to-safe)")],
+    "--algos": [(["algos", "--algos=ppo,sac"], "unknown algo 'sac' in --algos"),
+                (["time-to-safe", "--algos=nblc,"], "unknown algo '' in --algos"),
+                (["algos", "--algos=brax_ppo"], "unknown algo 'brax_ppo'"),
+                (["algos", "--algos=nblc@oops"], "--algos entry 'nblc@oops' expects KEY=VALUE"),
+                (["time-to-safe", "--algos=ppo_lag@gamma=2"], "gamma=2.0: must be in [0, 1]"),
+                (["time-to-safe", "--algos=brax_ppo@num_envs=12"], "brax_ppo: num_envs=12 is not divisible")],
+    "--cost-only": [(["algos", "--cost-only=1"], "ignored explicit argument"),
+                    (["time-to-safe", "--cost-only"], "--cost-only is for the algos suite")],
+    "--repeats": [(["algos", "--repeats=abc"], "invalid int value"), (["algos", "--repeats=0"], "--repeats=0: must be >= 1")],
+    "--total-steps": [(["brax", "--total-steps=1e6"], "invalid int value"),
+                      (["time-to-safe", "--total-steps=0"], "--total-steps=0: must be >= 1")],
+    "--num-evals": [(["brax", "--num-evals=abc"], "invalid int value"), (["time-to-safe", "--num-evals=-1"], "must be >= 1")],
+    "--eval-envs": [(["brax", "--eval-envs=abc"], "invalid int value"), (["brax", "--eval-envs=0"], "must be >= 1")],
+    "--num-envs": [(["algos", "--num-envs=abc"], "invalid int value"), (["algos", "--num-envs=0"], "must be >= 1")],
+    "--seeds": [(["algos", "--seeds=abc"], "invalid int value"), (["time-to-safe", "--seeds=0"], "--seeds=0: must be >= 1")],
+    "--iters": [(["scale", "--iters=abc"], "invalid int value"), (["scale", "--iters=0"], "--iters=0: must be >= 1")],
+    "--num-envs-list": [(["scale", "--num-envs-list=abc"], LIST), (["seeds", "--num-envs-list=4096,0"], LIST)],
+    "--seeds-list": [(["seeds", "--seeds-list=1,x"], LIST), (["seeds", "--seeds-list=-8"], LIST)],
+    "--contenders": [(["scale", "--contenders=ppo,sac"], "unknown --contenders entry 'sac'")],
+    "--processes": [(["devices", "--processes=1,x"], LIST), (["devices", "--processes=0"], LIST),
+                    (["scale", "--processes=2"], "--processes is for the devices suite")],
+    "--cpu-devices": [(["devices", "--cpu-devices=abc"], "invalid int value"), (["devices", "--cpu-devices=0"], "must be >= 1")],
+    "--distributed": [(["devices", "--distributed=1"], "ignored explicit argument")],
+    "--out": [(["algos", "--out=/tmp"], "--out /tmp: is a directory"),
+              (["algos", "--out=/nonexistent/r.json"], "directory /nonexistent does not exist")],
+}
+KILLTRIALS_BAD_INPUT = {
+    "--trials": [(["--trials=abc"], "invalid int value"), (["--trials=-1"], "--trials=-1: must be >= 0")],
+    "--seed": [(["--seed=abc"], "invalid int value")],
+    "--out": [(["--out=/dev/null"], "--out /dev/null: exists and is not a directory")],
+    "--rename-trials": [(["--rename-trials=abc"], "invalid int value"), (["--rename-trials=-1"], "must be >= 0")],
+    "-- RUN ARGS": [(["--", "--seeds=0"], "the run's arguments: --seeds=0: must be >= 1"),
+                    (["--", "--bogus"], "the run's arguments: unrecognized arguments: --bogus"),
+                    (["--", "--out=/tmp/x"], "give the run's arguments without --out"),
+                    (["--", "--no-compile-cache"], "without --out, --resume, --compile-cache, --no-compile-cache")],
+}
+SAMECHECK_BAD_INPUT = {
+    "--out": [(["--out=/dev/null"], "--out /dev/null: exists and is not a directory")],
+    "--ref": [(["--ref=/nonexistent"], "--ref /nonexistent: not a directory"), (["--ref={run}"], "has no finished run ppo")],
+    "--compile-cache": [(["--compile-cache=/proc/nope"], "--compile-cache /proc/nope: cannot create it")],
+    "--only": [(["--only=ppo,sac"], "unknown --only entry 'sac'; choose from: ppo, ppo_lag"), (["--only="], "unknown --only entry ''")],
+}
 TABLES = {"run": BAD_INPUT, "compare": COMPARE_BAD_INPUT, "evaluate": EVALUATE_BAD_INPUT,
-          "certcheck": CERTCHECK_BAD_INPUT}
+          "certcheck": CERTCHECK_BAD_INPUT, "bench": BENCH_BAD_INPUT, "killtrials": KILLTRIALS_BAD_INPUT,
+          "samecheck": SAMECHECK_BAD_INPUT}
 
 # A tiny budget before each case's own flags (the last of a repeated flag counts), so that a case
 # wrongly accepted trains for seconds, not a default run; {out}: a fresh directory.
 TINY_BASE = ["--out={out}", "--total-steps=256", "--num-envs=8", "--seeds=1", "--quiet", "--set", "num_evals=1",
              "--set", "unroll_length=8", "--set", "num_minibatches=1"]
-BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE], "evaluate": [], "certcheck": ["--seeds=1"]}
+BENCH_BASE = ["--out={out}.json", "--repeats=1", "--iters=1", "--total-steps=256", "--num-evals=1", "--eval-envs=1",
+              "--num-envs=8", "--seeds=1", "--num-envs-list=8", "--seeds-list=1"]
+BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE], "evaluate": [], "certcheck": ["--seeds=1"],
+        "bench": BENCH_BASE, "killtrials": ["--out={out}", "--trials=0", "--rename-trials=0"],
+        "samecheck": ["--out={out}", "--only=ppo"]}
 
 # Runs each command's `main` on its cases in one process (one jax import for all of them) and
 # prints [rc, stderr, stdout] per case as JSON.
@@ -127,8 +182,8 @@ def test_every_flag_is_in_the_table(module):
     import importlib
 
     parser = importlib.import_module(f"experiments.{module}").build_parser()
-    flags = {a.option_strings[-1] for a in parser._actions if a.option_strings} - {"--help"}
-    assert flags == set(TABLES[module])
+    flags = {a.option_strings[-1] if a.option_strings else a.dest for a in parser._actions} - {"--help"}
+    assert flags == {k for k in TABLES[module] if not k.startswith("-- ")}  # "-- RUN ARGS": no flag
 
 
 def test_bad_input_gives_one_line_and_exit_code_2(tmp_path):
@@ -143,7 +198,9 @@ def test_bad_input_gives_one_line_and_exit_code_2(tmp_path):
                          cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert res.returncode == 0, res.stderr[-3000:]
     assert "warp" not in res.stderr + res.stdout  # mujoco.mjx's import notice stays silenced
-    for (module, args, message), (rc, err, std) in zip(cases, json.loads(res.stdout.strip().splitlines()[-1])):
+    results = json.loads(res.stdout.strip().splitlines()[-1])
+    assert len(results) == len(cases)
+    for (module, args, message), (rc, err, std) in zip(cases, results):
         lines = err.strip().splitlines()
         assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (module, args, rc, err)
         assert "Traceback" not in err + std, (module, args)
@@ -160,8 +217,10 @@ def test_the_command_itself_answers_bad_input_in_one_line(args):
 
 
 def test_a_mistyped_flag_is_answered_before_jax_is_imported():
-    code = ("import sys\nfrom experiments.run import main\n"
-            "assert main(['--bogus-flag']) == 2\nassert 'jax' not in sys.modules, 'jax imported'\n")
+    code = ("import sys\nfrom experiments import bench, killtrials, run, samecheck\n"
+            "assert run.main(['--bogus-flag']) == 2\nassert bench.main(['algos', '--repeats=0']) == 2\n"
+            "assert killtrials.main(['--trials=-1']) == 2\nassert samecheck.main(['--out=x', '--only=nope']) == 2\n"
+            "assert 'jax' not in sys.modules, 'jax imported'\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
 
@@ -317,9 +376,41 @@ def test_certcheck_rejects_an_algorithm_without_a_barrier():
 
 def test_a_bench_contender_carries_its_settings():
     from experiments.bench import _contender
+    from experiments.run import UsageError
 
     assert _contender("nblc") == {"algo": "nblc"}
     assert _contender("nblc@cert_extra_steps=0@cert_source=experience") == {
         "algo": "nblc", "cert_extra_steps": 0, "cert_source": "experience"}
-    with pytest.raises(SystemExit, match="expects KEY=VALUE"):
+    with pytest.raises(UsageError, match="expects KEY=VALUE"):
         _contender("nblc@oops")
+
+
+def test_time_to_safe_bar_on_hand_built_curves():
+    """bench time-to-safe's bar on curves of 2 seeds x 4 evaluations: with a goal (reach >= 0.99
+    and no violation), without one (return >= the common bar and no violation), the return alone,
+    seeds of one process (one clock) and of one process each (Brax's), and never."""
+    import numpy as np
+
+    from experiments.bench import first_at_bar, return_bar
+
+    nan = np.full((2, 4), np.nan)
+    goal = {"process_s": np.array([[10.0, 20, 30, 40]] * 2), "env_steps": np.array([[0, 100, 200, 300]] * 2),
+            "eval_return_mean": np.array([[0.0, 5, 9, 10], [1, 9, 8, 10]]),
+            "eval_violation": np.array([[0.0, 0, 0.01, 0], [0, 0, 0, 0]]),
+            "eval_goal_reach_rate": np.array([[0.0, 1, 1, 1], [0, 0.98, 1, 1]])}
+    r = first_at_bar(goal, None)  # seed 0 at evaluation 1; seed 1 at 2 (0.98 < 0.99); both at 3 (seed 0 violates at 2)
+    assert [a["eval_index"] for a in r["per_seed"]] == [1, 2]
+    assert r["all_seeds"] == {"eval_index": 3, "process_s": 40.0, "env_steps": 300}
+    assert first_at_bar(goal, 9.0, safe=False)["all_seeds"]["eval_index"] == 3  # the return alone: 8 < 9 at 2
+    assert first_at_bar(goal, 9.0, safe=False)["per_seed"][1]["process_s"] == 20.0  # violations do not count
+    assert return_bar({"a": goal, "b": {**goal, "eval_return_mean": goal["eval_return_mean"] / 2}}) == 9.0
+    none = {**goal, "eval_goal_reach_rate": nan}  # no goal: the return bar instead of the reach
+    r = first_at_bar(none, 9.0)
+    assert [a["eval_index"] for a in r["per_seed"]] == [3, 1] and r["all_seeds"]["eval_index"] == 3
+    with pytest.raises(ValueError):
+        first_at_bar(none, None)
+    brax = {**goal, "process_s": np.array([[10.0, 20, 30, 40], [11, 21, 31, 41.5]])}  # one process per seed
+    assert first_at_bar(brax, None)["all_seeds"]["process_s"] == 41.5  # the later seed's clock
+    never = {**goal, "eval_violation": np.ones((2, 4)), "eval_return_mean": nan}
+    assert first_at_bar(never, None) == {"all_seeds": None, "per_seed": [None, None]}
+    assert first_at_bar(never, 0.0, safe=False)["all_seeds"] is None  # a NaN return never meets it
