@@ -172,6 +172,35 @@ def compiled_stats(compiled) -> dict:
     return {"device_bytes": int(total), "temp_bytes": int(m.temp_size_in_bytes)}
 
 
+# Dense TF32 matrix peaks (FLOP/s, no sparsity) of the cards the project is measured on, by
+# jax's device_kind; NVIDIA's data sheets (H100 SXM and H200: 494.7 TFLOP/s; H100 PCIe: 378).
+TF32_PEAK = {"H100 PCIe": 378e12, "H100": 494.7e12, "H200": 494.7e12, "A100": 156e12}
+
+
+def tf32_peak(device_kind: str) -> float | None:
+    """The card's dense TF32 peak (FLOP/s) from `TF32_PEAK`, None for any other device."""
+    for name, peak in TF32_PEAK.items():  # "H100 PCIe" before "H100"
+        if name in device_kind:
+            return peak
+    return None
+
+
+def ppo_matmul_flops(cfg: Config, obs_size: int, action_size: int, lagrangian: bool = False) -> float:
+    """Matrix-multiply FLOPs per env step of the PPO networks (2 in out per dense layer and
+    sample; a backward pass counted as two forwards), the certificates and the env left out:
+
+        policy forward (rollout) + value forwards on o_t and o_{t+1} (GAE)
+        + num_epochs (3 policy + 3 value) (the update, forward and backward),
+
+    with a second value network for the cost under the Lagrangian."""
+    def forward(sizes):
+        return sum(2.0 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    policy = forward([obs_size, *cfg.policy_hidden, action_size])
+    value = forward([obs_size, *cfg.value_hidden, 1]) * (2 if lagrangian else 1)
+    return policy + 2.0 * value + cfg.num_epochs * 3.0 * (policy + value)
+
+
 def time_program(fn, state, repeats: int, shardings=None) -> tuple[list[float], dict]:
     """Compiles fn(state) -> state ahead of time, runs it once, then times `repeats` calls.
     shardings: the state's, pinned on input and output (a mesh's placement kept fixed)."""
@@ -214,7 +243,15 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
         ts = jax.device_put(ts, pinned)
     times, stats = time_program(chunk, ts, repeats, pinned)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
-    return {"steps_per_s": steps / statistics.median(times), "times": times, **stats}
+    rate = steps / statistics.median(times)
+    from nblc_jax.parts import effective_spec
+    from nblc_jax.protocol import observation_size
+
+    flops = ppo_matmul_flops(cfg, observation_size(env), env.action_size, effective_spec(cfg, env).lagrangian)
+    peak = tf32_peak(jax.devices()[0].device_kind)
+    util = {"ppo_matmul_flops_per_step": flops, "ppo_matmul_tflops": flops * rate / 1e12,
+            "tf32_peak_fraction": None if peak is None else flops * rate / peak}
+    return {"steps_per_s": rate, "times": times, **stats, **util}
 
 
 def measure_rollout(env, cfg: Config, repeats: int) -> dict:
@@ -258,8 +295,11 @@ def bench_scale(args) -> dict:
             except Exception as e:  # out of memory at the largest sizes, for one
                 row[name] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"}
             r = row[name]
+            frac = r.get("tf32_peak_fraction")
             print(f"num_envs {n:>6} {name:<15} " + (f"{r['steps_per_s']:>14,.0f} env-steps/s  compile "
                   f"{r.get('compile_s', float('nan')):6.1f} s  device {r.get('device_bytes', 0) / 2**30:6.2f} GiB"
+                  + (f"  PPO matmuls {r['ppo_matmul_tflops']:.1f} TFLOP/s" if "ppo_matmul_tflops" in r else "")
+                  + (f" ({frac:.1%} of the TF32 peak)" if frac is not None else "")
                   if "steps_per_s" in r else r["error"]), flush=True)
         results.append(row)
     return {"suite": "scale", "env": args.env, "scale": SCALE, "networks": BRAX_NETS, "rows": results}

@@ -385,6 +385,20 @@ def test_a_bench_contender_carries_its_settings():
         _contender("nblc@oops")
 
 
+def test_bench_counts_the_ppo_matmuls_and_names_the_tf32_peak():
+    """Brax's networks on the unicycle (23 inputs, 2 actions): 7.61 MFLOP per env step, counted by hand."""
+    from experiments.bench import BRAX_NETS, ppo_matmul_flops, tf32_peak
+    from nblc_jax.config import Config
+
+    cfg = Config(num_epochs=4, **BRAX_NETS)
+    policy = 2 * (23 * 32 + 3 * 32 * 32 + 32 * 2)
+    value = 2 * (23 * 256 + 4 * 256 * 256 + 256)
+    assert ppo_matmul_flops(cfg, 23, 2) == policy + 2 * value + 4 * 3 * (policy + value) == 7_612_736
+    assert ppo_matmul_flops(cfg, 23, 2, lagrangian=True) == policy + 4 * value + 12 * (policy + 2 * value)
+    assert tf32_peak("NVIDIA H100 PCIe") == 378e12 and tf32_peak("NVIDIA H100 80GB HBM3") == 494.7e12
+    assert tf32_peak("NVIDIA H200") == 494.7e12 and tf32_peak("cpu") is None
+
+
 def test_time_to_safe_bar_on_hand_built_curves():
     """bench time-to-safe's bar on curves of 2 seeds x 4 evaluations: with a goal (reach >= 0.99
     and no violation), without one (return >= the common bar and no violation), the return alone,
