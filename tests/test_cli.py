@@ -405,7 +405,7 @@ def test_time_to_safe_bar_on_hand_built_curves():
     seeds of one process (one clock) and of one process each (Brax's), and never."""
     import numpy as np
 
-    from experiments.bench import first_at_bar, return_bar
+    from experiments.time_to_safe import first_at_bar, return_bar
 
     nan = np.full((2, 4), np.nan)
     goal = {"process_s": np.array([[10.0, 20, 30, 40]] * 2), "env_steps": np.array([[0, 100, 200, 300]] * 2),
