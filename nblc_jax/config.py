@@ -27,6 +27,8 @@ CERT_SOURCES = ("auto", "model", "experience")
 MOTIONS = ("auto", "continuous", "discrete")
 SWITCHES = ("auto", "on", "off")
 SHUFFLES = ("sort", "feistel")
+# fields that were bools and are now switches: a bool is read as (False, True) -> these
+_WERE_BOOLS = {"keep_best_violation_free": ("off", "on")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +50,7 @@ class Config:
     # keep_best: an evaluation in which no episode violated beats one in which any did (then the
     # order of `metrics.better_evaluation`): the filter's promise as the selection's first key.
     # auto: on where the barrier is learned from the cost alone (nothing certifies it but the
-    # evaluations), off otherwise; on | off
+    # evaluations), off otherwise; on | off (an older config's true / false read as on / off)
     keep_best_violation_free: str = "auto"
     # ---- PPO
     num_minibatches: int = 8
@@ -143,6 +145,9 @@ class Config:
     # ------------------------------------------------------------ validation
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
+        for name, (off, on) in _WERE_BOOLS.items():  # configs written before they were switches
+            if isinstance(getattr(self, name), bool):
+                object.__setattr__(self, name, on if getattr(self, name) else off)
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
             kind = hints[field.name]

@@ -11,8 +11,10 @@ the order of their arguments i = 0, 1, ..., 2^b - 1, are each of 0..n-1 exactly 
 permutation of [0, n), compacted by a cumulative sum and a scatter (no sort, no loop).
 
 The round function is a 32-bit integer hash (multiply, xor-shift) of the half and the round's
-key; four rounds of a keyed hash are the Luby-Rackoff construction of a pseudo-random
-permutation. Shapes: key (2,) uint32 or a typed key -> (n,) int32.
+key: four rounds in the manner of Luby and Rackoff's construction, of statistical (not
+cryptographic) quality, which is what a minibatch shuffle needs; tests/test_stages.py checks
+that each value lands in each position about equally often. Shapes: key (2,) uint32 or a typed
+key -> (n,) int32.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ def feistel(key: Array, i: Array, half_bits: int) -> Array:
 
 
 def permutation(key: Array, n: int) -> Array:
-    """A uniformly keyed pseudo-random permutation of [0, n), without sorting: (n,) int32."""
+    """A keyed pseudo-random permutation of [0, n), without sorting: (n,) int32."""
     if n < 1:
         raise ValueError(f"permutation of {n} elements")
     half_bits = max(1, -(-max(n - 1, 1).bit_length() // 2))

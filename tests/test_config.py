@@ -51,6 +51,9 @@ def test_json_round_trip_and_replace(tmp_path):
     assert c.replace(num_envs=8).num_envs == 8 and c.num_envs == 256
     with pytest.raises(Exception):
         c.num_envs = 3  # frozen
+    # a config of the version before keep_best_violation_free became a switch still loads
+    old = {**c.to_dict(), "keep_best_violation_free": True}
+    assert Config.from_dict(old).keep_best_violation_free == "on"
 
 
 def test_malformed_config_files(tmp_path):
