@@ -18,15 +18,8 @@
         memory grows with the number of training chunks;
     python -m experiments.bench time-to-safe [--env=unicycle,cartpole,...] [--algos=nblc,ppo_lag,brax_ppo]
             [--seeds=5] [--total-steps=N] [--num-evals=K]
-        per task (default every registered one) and contender, the wall clock from process start
-        to the first evaluation at the bar, compile included: no evaluation violation on any
-        seed and, on a task with a goal, goal reach >= 0.99 on every seed, on a task without
-        one, eval return >= metrics.common_bar of the contenders' final returns (0.9 R*). Each
-        contender trains in a fresh process, one at a time, compile cache off: ours through
-        `experiments.run --no-compile-cache` (the time from curves.csv's process_s), Brax's PPO
-        trainer at our ppo config's settings one process per seed. Also reported: env steps at
-        the bar, each seed's own time, the time to the same return bar safe or not, compile
-        seconds and the whole process's wall.
+        per task and contender, the wall clock from process start to the first safe evaluation
+        at the task's bar, compile included (`experiments.time_to_safe` says how).
 
 The throughput suites' timings exclude compilation: ours is compiled ahead of time, and Brax's
 clock starts at its first progress callback (after its first evaluation, which includes its
@@ -228,6 +221,8 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
     import jax
 
     from nblc_jax import sharding
+    from nblc_jax.parts import effective_spec
+    from nblc_jax.protocol import observation_size
     from nblc_jax.trainer import SEED_AXES, make_trainer
     from nblc_jax.xla_options import jit
 
@@ -243,9 +238,6 @@ def measure_training(env, cfg: Config, repeats: int, seeds: int = 1, mesh=None) 
     times, stats = time_program(chunk, ts, repeats, pinned)
     steps = seeds * cfg.iters_per_eval * cfg.batch_size
     rate = steps / statistics.median(times)
-    from nblc_jax.parts import effective_spec
-    from nblc_jax.protocol import observation_size
-
     flops = ppo_matmul_flops(cfg, observation_size(env), env.action_size, effective_spec(cfg, env).lagrangian)
     peak = tf32_peak(jax.devices()[0].device_kind)
     util = {"ppo_matmul_flops_per_step": flops, "ppo_matmul_tflops": flops * rate / 1e12,

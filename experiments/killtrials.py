@@ -137,14 +137,14 @@ OWN_RUN_FLAGS = ("--out", "--resume", "--compile-cache", "--no-compile-cache")  
 
 def check_run_args(run_args) -> None:
     """The run's arguments as `experiments.run` checks its flags (no jax); raises UsageError."""
-    from experiments.run import UsageError, check_counts
+    from experiments.run import RUN_COUNTS, UsageError, check_counts
     from experiments.run import build_parser as run_parser
 
     if any(a.split("=")[0] in OWN_RUN_FLAGS for a in run_args):
         raise UsageError(f"give the run's arguments without {', '.join(OWN_RUN_FLAGS)}")
     try:
         run = run_parser().parse_args(run_args)
-        check_counts(run, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
+        check_counts(run, RUN_COUNTS)
     except UsageError as e:
         raise UsageError(f"the run's arguments: {e}") from None
 

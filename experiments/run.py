@@ -126,6 +126,9 @@ def parse_set(items: Sequence[str], what: str = "--set") -> dict[str, Any]:
     return out
 
 
+RUN_COUNTS = ("seeds", "total_steps", "num_envs", "checkpoint_every")  # this command's count flags
+
+
 def check_counts(args, names: Sequence[str]) -> None:
     """The count flags `names` (attributes of args, None where not given) are >= 1, and the
     base seed, where the command has one, is one PRNGKey takes; raises UsageError."""
@@ -216,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.heartbeat_timeout is not None and (not args.distributed or args.heartbeat_timeout < 1):
             raise UsageError("--heartbeat-timeout needs --distributed and a value >= 1")
         if not args.resume:
-            check_counts(args, ("seeds", "total_steps", "num_envs", "checkpoint_every"))
+            check_counts(args, RUN_COUNTS)
     except UsageError as e:
         return _usage_error(e)
     from nblc_jax.multihost import DistributedError, initialize
