@@ -97,25 +97,32 @@ class Group:
     """The N processes of a run and their output pumps."""
 
     def __init__(self, cmd: list[str], n: int, cpu_devices: int | None, port: int):
+        self.cmd, self.n, self.cpu_devices, self.port = cmd, n, cpu_devices, port
         self.procs, self.tails, self.pumps = [], [], []
-        for i in range(n):
-            p = subprocess.Popen(cmd, env=child_env(dict(os.environ), i, n, port, cpu_devices), text=True,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+
+    def start(self) -> None:
+        """Starts the processes and their pumps (supervise calls it once its signal handlers
+        are in place, so that a Ctrl-C during the start is handled like any other)."""
+        for i in range(self.n):
+            p = subprocess.Popen(self.cmd, env=child_env(dict(os.environ), i, self.n, self.port, self.cpu_devices),
+                                 text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
                                  preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
             tail = collections.deque(maxlen=20)
             out, err = (sys.stdout, sys.stderr) if i == 0 else (None, None)
-            self.pumps += [threading.Thread(target=_pump, args=(p.stdout, out, None), daemon=True),
-                           threading.Thread(target=_pump, args=(p.stderr, err, tail), daemon=True)]
+            pumps = [threading.Thread(target=_pump, args=(p.stdout, out, None), daemon=True),
+                     threading.Thread(target=_pump, args=(p.stderr, err, tail), daemon=True)]
             self.procs.append(p)
             self.tails.append(tail)
-        for t in self.pumps:
-            t.start()
+            self.pumps += pumps
+            for t in pumps:
+                t.start()
 
     def codes(self) -> list[int | None]:
         return [p.poll() for p in self.procs]
 
-    def signal_all(self, sig) -> None:
-        for p in self.procs:
+    def signal_all(self, sig, first: int = 0) -> None:
+        """Sends `sig` to processes first.. that are still running."""
+        for p in self.procs[first:]:
             if p.poll() is None:
                 try:
                     p.send_signal(sig)
@@ -135,21 +142,26 @@ class Group:
 
 
 def supervise(group: Group, grace: float, poll: float = 0.05) -> int:
-    """Waits for the group; stops it when one process fails or a signal comes. Exit code."""
-    n = len(group.procs)
+    """Starts the group and waits for it; stops it when one process fails or a signal comes.
+    Exit code."""
+    n = group.n
     stop: list[int] = []
+    told = [0]  # how many processes have been sent the SIGINT
 
     def on_signal(sig, _frame):
         if stop:  # a second Ctrl-C: no more waiting
             group.signal_all(signal.SIGKILL)
         stop.append(sig)
+        told[0] = len(group.procs)
         group.signal_all(signal.SIGINT)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        group.start()
         while True:
             codes = group.codes()
             if stop:
+                group.signal_all(signal.SIGINT, told[0])  # those started after the signal came (once each)
                 group.wait_all(grace)
                 return 130
             if all(c is not None for c in codes):

@@ -69,8 +69,9 @@ def test_the_launcher_supervises_its_processes():
     assert err.strip().splitlines() == ["error: process 1 of 2 exited with code 3; stopped the other 1 "
                                         "(its last line: boom)"], err
 
-    # Ctrl-C: forwarded to both, which exit 130 as the runner does
-    code, out, err, took = supervise("wait,wait", interrupt=True)
+    # Ctrl-C: forwarded to all, which exit 130 as the runner does
+    # (eight, so that the SIGINT comes while the later ones are still starting)
+    code, out, err, took = supervise(",".join(["wait"] * 8), interrupt=True)
     assert code == 130 and took < 30, (code, took, err)
 
 
