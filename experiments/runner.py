@@ -81,7 +81,10 @@ class Run:
         self.selected_steps = None  # keep_best: env steps of each seed's chosen evaluation
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
         if self.cert_source is not None:
-            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}")
+            parts = self.trainer.parts
+            H = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
+            self.label_horizon = H
+            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {H} steps")
         spec = effective_spec(config, env)  # the components this env gets
         if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"
@@ -420,6 +423,7 @@ class Run:
             "env": self.meta["env"],
             "algo": self.config.algo,
             "cert_source": self.cert_source,
+            **({"label_horizon": self.label_horizon} if self.cert_source is not None else {}),
             "lagrangian": bool(self.lagrangian),
             "cost_only": bool(self.meta.get("cost_only", False)),
             "seeds": self.seeds,

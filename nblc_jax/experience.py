@@ -222,6 +222,7 @@ class ExperienceCertificates(NamedTuple):
     observe: Callable[[Any], Array]  # one env state -> o (n,)
     input_size: int
     rate: float  # lam
+    horizon: int  # H = config.label_horizon, of the rollout labels and the probes
     init: Callable[[Array], Any]  # key -> barrier params
     barrier: Callable[[Any, RunningStats], Callable[[Array], Array]]  # (params, stats) -> (o -> h)
     init_buffers: Callable[[Array], ExperienceBuffers]  # reset observations (E, n) -> buffers
@@ -261,6 +262,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
     probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
     J = probes.shape[0] + int(config.feedback_probe)
     lam = discrete_rate(env, config)
+    H = config.label_horizon
     eps = config.barrier_eps
     net = BarrierNet(config.cert_hidden, "tanh")
     half = config.cert_batch // 2
@@ -281,7 +283,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         """(o(step(x, a_j)) (J, n), escapes_j (J,), end states) of the probes; the step is pure:
         x is untouched."""
         policy = policy if config.feedback_probe else None
-        return probe_rollouts(env.step, observe, x, probes, config.label_horizon, policy,
+        return probe_rollouts(env.step, observe, x, probes, H, policy,
                               track_hits=config.probe_hits)
 
     def unvisited_rows(x, policy, arrived_safe=1.0):
@@ -412,7 +414,7 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
         return loss, metrics
 
     return ExperienceCertificates(
-        observe, n, lam, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss
+        observe, n, lam, H, init, barrier, init_buffers, update_buffers, sample_batch, barrier_loss
     )
 
 

@@ -92,7 +92,7 @@ def refresh_buffers(parts: Parts, ts: TrainState, traj: Transition, flat: Batch,
     batch = traj.cost.size
     if parts.experience:
         _, safe, danger = jax.vmap(
-            lambda c, te, d: cost_labels(c, te, d, config.label_horizon), in_axes=1, out_axes=1
+            lambda c, te, d: cost_labels(c, te, d, parts.xcerts.horizon), in_axes=1, out_axes=1
         )(traj.cost, traj.term, traj.done)
         rollout = {
             "env_state": flatten(traj.env_state), "s": flat["s"], "s_next": flat["s_next"],

@@ -52,7 +52,8 @@ def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, caps
     assert "learned from experience" in printed and "also learns from the cost" in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cert_source"] == "experience" and summary["cost_only"] is True
-    assert summary["lagrangian"] is True
+    assert summary["lagrangian"] is True and summary["label_horizon"] == 10  # the default's H
+    assert "labels over 10 steps" in printed
     assert json.loads((out / "run.json").read_text())["cost_only"] is True
     from experiments.evaluate import main as evaluate  # restores the experience buffers too
 

@@ -182,6 +182,7 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
     assert cert_source(cfg.replace(cert_source="experience"), env) == "experience"
     xc = make_experience_certificates(wrapped, cfg)
     assert xc.input_size == env.observation_size and xc.rate == pytest.approx(5.0 * 0.05)
+    assert xc.horizon == cfg.label_horizon  # the rollout labels' and the probes' H
     with pytest.raises(envs.EnvError, match="constraint"):  # the model source needs its pieces
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "model")
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
