@@ -81,10 +81,9 @@ class Run:
         self.selected_steps = None  # keep_best: env steps of each seed's chosen evaluation
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
         if self.cert_source is not None:
-            parts = self.trainer.parts
-            H = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
-            self.label_horizon = H
-            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {H} steps")
+            parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
+            self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
+            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {self.label_horizon} steps")
         spec = effective_spec(config, env)  # the components this env gets
         if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"
