@@ -1,7 +1,8 @@
 """Benchmarks, throughput and time to a safe policy, printed as tables and written as JSON. Never a timed unit test.
 
-    python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2]
-        our PPO against Brax's own PPO trainer, same env and settings, side by side;
+    python -m experiments.bench brax  [--env=brax:inverted_pendulum] [--repeats=2] [--algos=ppo,ppo@shuffle=feistel]
+        our PPO (each `--algos` entry: ppo under settings of its own) against Brax's own PPO
+        trainer, same env and settings, side by side;
     python -m experiments.bench algos [--env=unicycle] [--algos=ppo,nblc,...] [--seeds=1] [--repeats=3] [--cost-only]
         whole training schedules (every iteration, no evaluations) of several of our
         algorithms, side by side;
@@ -450,13 +451,17 @@ def bench_brax(args) -> dict:
     env = _envs().make(args.env)
     length = _envs().default_overrides(args.env).get("episode_length", 1000)
     cfg = ours_config(BRAX_SETTINGS, args.total_steps, length, args.num_evals, args.eval_envs)
-    rows = {"ours_ppo": [], "brax_ppo": []}
+    # our contenders: `--algos` entries of ppo ("ppo", "ppo@shuffle=feistel"), each under Brax's settings
+    ours = {("ours_" + label): cfg.replace(**{k: v for k, v in _contender(label).items() if k != "algo"})
+            for label in args.algos.split(",")}
+    rows = {**{name: [] for name in ours}, "brax_ppo": []}
     for r in range(args.repeats):
-        rows["ours_ppo"].append(run_ours(env, cfg, seed=r))
+        for name, c in ours.items():
+            rows[name].append(run_ours(env, c, seed=r))
         rows["brax_ppo"].append(run_brax(env, BRAX_SETTINGS, cfg.env_steps_per_seed, length,
                                          args.num_evals, args.eval_envs, seed=r))
-        print(f"repeat {r}: ours {rows['ours_ppo'][-1]['steps_per_s']:,.0f} steps/s, "
-              f"brax {rows['brax_ppo'][-1]['steps_per_s']:,.0f} steps/s", flush=True)
+        print(f"repeat {r}: " + ", ".join(f"{name} {rows[name][-1]['steps_per_s']:,.0f}" for name in rows)
+              + " steps/s", flush=True)
     return {"suite": "brax", "env": args.env, "settings": BRAX_SETTINGS, "networks": BRAX_NETS,
             "env_steps": cfg.env_steps_per_seed, "runs": rows}
 
@@ -534,11 +539,11 @@ def summarise(result: dict) -> None:
     med = {k: statistics.median(r["steps_per_s"] for r in v) for k, v in runs.items()}
     ref = next(iter(med))
     print(f"\n{result['suite']} benchmark on {result['env']} ({machine()['backend']}):")
-    print(f"{'contender':<20}{'env-steps/s (median)':>22}{'samples':>9}   {'ratio to ' + ref:<22}{'final return':>12}")
+    print(f"{'contender':<28}{'env-steps/s (median)':>22}{'samples':>9}   {'ratio to ' + ref:<22}{'final return':>12}")
     for k, v in med.items():
         ret = [r["final_return"] for r in runs[k] if "final_return" in r]
         ret_s = f"{statistics.median(ret):.1f}" if ret else "-"
-        print(f"{k:<20}{v:>22,.0f}{len(runs[k]):>9}   {v / med[ref]:<22.2f}{ret_s:>12}")
+        print(f"{k:<28}{v:>22,.0f}{len(runs[k]):>9}   {v / med[ref]:<22.2f}{ret_s:>12}")
     result["median_steps_per_s"] = med
 
 
@@ -554,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("suite", choices=SUITES)
     p.add_argument("--env", default=None, help="the env (default unicycle; brax: brax:inverted_pendulum); "
                    "time-to-safe: a comma-separated list, default every registered task")
-    p.add_argument("--algos", default=None, help="comma-separated (default ppo,nblc; time-to-safe: "
+    p.add_argument("--algos", default=None, help="comma-separated (default ppo,nblc; brax: ppo entries only; time-to-safe: "
                    f"{TIME_TO_SAFE_ALGOS}); an entry may carry settings: nblc@cert_extra_steps=0 (time-to-safe: "
                    "config values of that contender's runs, e.g. nblc@num_envs=512)")
     p.add_argument("--cost-only", action="store_true", help="algos: the env behind envs.cost_only")
@@ -630,6 +635,13 @@ def check_names(args) -> None:
         if name not in envs.names() and ":" not in name:
             raise UsageError(f"unknown env {name!r}; choose one of: {', '.join(envs.names())}, brax:NAME, "
                              "or package.module:ClassOrFactory")
+    if args.suite == "brax":
+        for entry in args.algos.split(","):
+            if _contender(entry)["algo"] != "ppo":
+                raise UsageError(f"--algos entry {entry!r}: the brax suite times our ppo against Brax's "
+                                 "(entries: ppo, ppo@key=value)")
+            Config.from_dict({**envs.default_overrides(args.env), **_contender(entry)})
+        return
     if args.suite not in ("algos", "seeds", "devices", "time-to-safe"):
         return
     known = [*ALGOS, BRAX_PPO] if args.suite == "time-to-safe" else list(ALGOS)
@@ -664,7 +676,7 @@ def main(argv=None) -> int:
     tts = args.suite == "time-to-safe"
     args.env = args.env or (",".join(_envs().names()) if tts else "brax:inverted_pendulum" if args.suite == "brax"
                             else "unicycle")
-    args.algos = args.algos or (TIME_TO_SAFE_ALGOS if tts else "ppo,nblc")
+    args.algos = args.algos or (TIME_TO_SAFE_ALGOS if tts else "ppo" if args.suite == "brax" else "ppo,nblc")
     if args.suite == "brax":
         args.total_steps, args.num_evals = args.total_steps or 300_000, args.num_evals or 5
     if args.suite == "algos":

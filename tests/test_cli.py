@@ -110,6 +110,8 @@ BENCH_BAD_INPUT = {
     "--algos": [(["algos", "--algos=ppo,sac"], "unknown algo 'sac' in --algos"),
                 (["time-to-safe", "--algos=nblc,"], "unknown algo '' in --algos"),
                 (["algos", "--algos=brax_ppo"], "unknown algo 'brax_ppo'"),
+                (["brax", "--algos=ppo,nblc"], "--algos entry 'nblc': the brax suite times our ppo"),
+                (["brax", "--algos=ppo@shuffle=bogus"], "unknown shuffle 'bogus'"),
                 (["algos", "--algos=nblc@oops"], "--algos entry 'nblc@oops' expects KEY=VALUE"),
                 (["time-to-safe", "--algos=ppo_lag@gamma=2"], "gamma=2.0: must be in [0, 1]"),
                 (["time-to-safe", "--algos=brax_ppo@num_envs=12"], "brax_ppo: num_envs=12 is not divisible")],
