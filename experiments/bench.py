@@ -447,13 +447,28 @@ def _cpu_model() -> str:
         return platform.processor() or platform.machine()
 
 
-def bench_brax(args) -> dict:
-    env = _envs().make(args.env)
+def brax_contenders(args) -> dict[str, Config]:
+    """Our side of the brax suite: one config per `--algos` entry of ppo ("ppo",
+    "ppo@shuffle=feistel"), Brax's settings with the entry's on top; ConfigError for a bad one."""
+    from experiments.run import UsageError
+
     length = _envs().default_overrides(args.env).get("episode_length", 1000)
     cfg = ours_config(BRAX_SETTINGS, args.total_steps, length, args.num_evals, args.eval_envs)
-    # our contenders: `--algos` entries of ppo ("ppo", "ppo@shuffle=feistel"), each under Brax's settings
-    ours = {("ours_" + label): cfg.replace(**{k: v for k, v in _contender(label).items() if k != "algo"})
-            for label in args.algos.split(",")}
+    ours = {}
+    for entry in args.algos.split(","):
+        values = _contender(entry)
+        if values.pop("algo") != "ppo":
+            raise UsageError(f"--algos entry {entry!r}: the brax suite times our ppo against Brax's "
+                             "(entries: ppo, ppo@key=value)")
+        ours["ours_" + entry] = cfg.replace(**values)
+    return ours
+
+
+def bench_brax(args) -> dict:
+    env = _envs().make(args.env)
+    ours = brax_contenders(args)
+    cfg = next(iter(ours.values()))  # the settings Brax's side shares (its env steps, its length)
+    length = cfg.episode_length
     rows = {**{name: [] for name in ours}, "brax_ppo": []}
     for r in range(args.repeats):
         for name, c in ours.items():
@@ -610,6 +625,9 @@ def check_flags(args) -> None:
         _int_list(args.processes, "--processes")
         if args.suite != "devices" or args.distributed:
             raise UsageError("--processes is for the devices suite")
+    if args.suite == "brax" and args.num_evals is not None and args.num_evals < 2:
+        raise UsageError(f"--num-evals={args.num_evals}: the brax suite times Brax's PPO between its "
+                         "first and last evaluations, so it needs >= 2")
     if args.cost_only and args.suite != "algos":
         raise UsageError("--cost-only is for the algos suite")
     if args.env is not None and "," in args.env and args.suite != "time-to-safe":
@@ -636,11 +654,7 @@ def check_names(args) -> None:
             raise UsageError(f"unknown env {name!r}; choose one of: {', '.join(envs.names())}, brax:NAME, "
                              "or package.module:ClassOrFactory")
     if args.suite == "brax":
-        for entry in args.algos.split(","):
-            if _contender(entry)["algo"] != "ppo":
-                raise UsageError(f"--algos entry {entry!r}: the brax suite times our ppo against Brax's "
-                                 "(entries: ppo, ppo@key=value)")
-            Config.from_dict({**envs.default_overrides(args.env), **_contender(entry)})
+        brax_contenders(args)  # the configs that will run, checked before anything trains
         return
     if args.suite not in ("algos", "seeds", "devices", "time-to-safe"):
         return

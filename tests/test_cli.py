@@ -120,7 +120,8 @@ BENCH_BAD_INPUT = {
     "--repeats": [(["algos", "--repeats=abc"], "invalid int value"), (["algos", "--repeats=0"], "--repeats=0: must be >= 1")],
     "--total-steps": [(["brax", "--total-steps=1e6"], "invalid int value"),
                       (["time-to-safe", "--total-steps=0"], "--total-steps=0: must be >= 1")],
-    "--num-evals": [(["brax", "--num-evals=abc"], "invalid int value"), (["time-to-safe", "--num-evals=-1"], "must be >= 1")],
+    "--num-evals": [(["brax", "--num-evals=abc"], "invalid int value"), (["time-to-safe", "--num-evals=-1"], "must be >= 1"),
+                    (["brax", "--num-evals=1"], "the brax suite times Brax's PPO between its first and last")],
     "--eval-envs": [(["brax", "--eval-envs=abc"], "invalid int value"), (["brax", "--eval-envs=0"], "must be >= 1")],
     "--num-envs": [(["algos", "--num-envs=abc"], "invalid int value"), (["algos", "--num-envs=0"], "must be >= 1")],
     "--seeds": [(["algos", "--seeds=abc"], "invalid int value"), (["time-to-safe", "--seeds=0"], "--seeds=0: must be >= 1")],
@@ -159,7 +160,7 @@ TABLES = {"run": BAD_INPUT, "compare": COMPARE_BAD_INPUT, "evaluate": EVALUATE_B
 # wrongly accepted trains for seconds, not a default run; {out}: a fresh directory.
 TINY_BASE = ["--out={out}", "--total-steps=256", "--num-envs=8", "--seeds=1", "--quiet", "--set", "num_evals=1",
              "--set", "unroll_length=8", "--set", "num_minibatches=1"]
-BENCH_BASE = ["--out={out}.json", "--repeats=1", "--iters=1", "--total-steps=256", "--num-evals=1", "--eval-envs=1",
+BENCH_BASE = ["--out={out}.json", "--repeats=1", "--iters=1", "--total-steps=256", "--num-evals=2", "--eval-envs=1",
               "--num-envs=8", "--seeds=1", "--num-envs-list=8", "--seeds-list=1"]
 BASE = {"run": TINY_BASE, "compare": ["--algos=ppo", *TINY_BASE], "evaluate": [], "certcheck": ["--seeds=1"],
         "bench": BENCH_BASE, "killtrials": ["--out={out}", "--trials=0", "--rename-trials=0"],
