@@ -28,7 +28,8 @@ MOTIONS = ("auto", "continuous", "discrete")
 SWITCHES = ("auto", "on", "off")
 SHUFFLES = ("sort", "feistel")
 # fields that were bools and are now switches: a bool is read as (False, True) -> these
-_WERE_BOOLS = {"keep_best_violation_free": ("off", "on")}
+_WERE_BOOLS = {"keep_best_violation_free": ("off", "on"), "lost_passes": ("off", "infeasible")}
+LOST_PASSES = ("off", "infeasible", "outside")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,9 +86,12 @@ class Config:
     lagrangian: str = "auto"
     # ---- safety filter
     filter_mode: str = "project"
-    # experience-labelled barrier: when no candidate keeps the condition and h(x) <= 0, execute
-    # the proposal (the barrier has no recovery to offer) instead of the candidate of largest c
-    lost_passes: bool = True
+    # experience-labelled barrier, where h(x) <= 0 (the barrier calls the state lost): the
+    # proposal passes when no candidate keeps the condition (infeasible), or wherever h(x) <= 0
+    # (outside: the filter acts only inside {h > 0}, the set it certifies), instead of the
+    # candidate the filter would pick; off: the filter acts everywhere (an older config's true /
+    # false read as infeasible / off)
+    lost_passes: str = "infeasible"
     # experience-labelled barrier: the filter acts once the barrier classifies the replayed
     # labelled states at least this well (the smaller of its safe and unsafe accuracy, over the
     # last iteration's batches); 0: from the first cost on
@@ -182,6 +186,7 @@ class Config:
         _choice("lagrangian", self.lagrangian, SWITCHES)
         _choice("keep_best_violation_free", self.keep_best_violation_free, SWITCHES)
         _choice("shuffle", self.shuffle, SHUFFLES)
+        _choice("lost_passes", self.lost_passes, LOST_PASSES)
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",

@@ -123,10 +123,11 @@ def make_step_filter(config, env, xcerts):
     The condition is h(o(env.step(x, a))) - (1 - lam) h(o(x)) >= 0 (`filter.step_project`).
     Until the barrier has seen a state with cost > 0 it knows no hazard, and the proposal
     passes unchanged; so it does while the barrier's accuracy on its replay is below
-    `config.arm_accuracy`. With `config.lost_passes`, where no candidate keeps the condition and
-    h(x) <= 0 the proposal passes too: the barrier says the state is lost and offers no
-    recovery, so the policy (which also learns from the cost) acts, not the candidate of
-    largest c on a barrier that is wrong there.
+    `config.arm_accuracy`. Where h(x) <= 0 the barrier says the state is lost, and
+    `config.lost_passes` lets the proposal pass there: where no candidate keeps the condition
+    too ("infeasible", the default), or wherever h(x) <= 0 ("outside": the filter acts only
+    inside {h > 0}, the set it certifies). The policy (which also learns from the cost) then
+    acts, not a candidate chosen by the gradient of a barrier that is wrong there.
     """
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
@@ -139,8 +140,10 @@ def make_step_filter(config, env, xcerts):
         )
         a_nom = jnp.clip(a_nom, low, high)
         armed = (bufs.unsafe_seen > 0) & (bufs.accuracy >= config.arm_accuracy)
-        if config.lost_passes:  # nothing certified from h(x) <= 0: the barrier has no recovery
-            lost = (info["feasible"] < 1) & (info["barrier_value"] <= 0)
+        if config.lost_passes != "off":  # h(x) <= 0: the barrier offers no certified recovery
+            lost = info["barrier_value"] <= 0
+            if config.lost_passes == "infeasible":
+                lost = lost & (info["feasible"] < 1)
             a = jnp.where(lost, a_nom, a)
             info = {**info, "intervened": jnp.where(lost, 0.0, info["intervened"]),
                     "correction": jnp.where(lost, 0.0, info["correction"])}

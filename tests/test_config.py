@@ -51,9 +51,13 @@ def test_json_round_trip_and_replace(tmp_path):
     assert c.replace(num_envs=8).num_envs == 8 and c.num_envs == 256
     with pytest.raises(Exception):
         c.num_envs = 3  # frozen
-    # a config of the version before keep_best_violation_free became a switch still loads
-    old = {**c.to_dict(), "keep_best_violation_free": True}
+    # a config of the version before keep_best_violation_free and lost_passes were switches loads
+    old = {**c.to_dict(), "keep_best_violation_free": True, "lost_passes": True}
     assert Config.from_dict(old).keep_best_violation_free == "on"
+    assert Config.from_dict(old).lost_passes == "infeasible"
+    assert Config.from_dict({**old, "lost_passes": False}).lost_passes == "off"
+    with pytest.raises(ConfigError, match="lost_passes"):
+        Config.from_dict({**old, "lost_passes": "sometimes"})
 
 
 def test_malformed_config_files(tmp_path):

@@ -216,10 +216,11 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
 
 
 def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lagrangian():
-    """Where no candidate keeps the condition and h(x) <= 0 the barrier has no recovery to offer:
-    with `lost_passes` the proposal passes (no intervention counted), without it the candidate of
-    largest c is executed; below `arm_accuracy` the filter passes everything. A barrier learned
-    from experience turns the cost's Lagrangian on."""
+    """Where h(x) <= 0 the barrier has no certified recovery to offer: with `lost_passes` =
+    "infeasible" (the default) the proposal passes where no candidate keeps the condition too
+    (no intervention counted), with "outside" wherever h(x) <= 0, with "off" the filter's pick is
+    executed (the candidate of largest c when none is certified); below `arm_accuracy` the filter
+    passes everything. A barrier learned from experience turns the cost's Lagrangian on."""
     env = envs.cost_only(envs.make("unicycle"))
     cfg = tiny_config(algo="nblc")
     spec = effective_spec(cfg, env)
@@ -227,32 +228,44 @@ def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lag
     assert not effective_spec(cfg.replace(lagrangian="off"), env).lagrangian
     assert effective_spec(cfg.replace(algo="ppo", lagrangian="on"), env).lagrangian
     assert not effective_spec(cfg, envs.make("unicycle")).lagrangian  # the model source: as the paper
+    assert cfg.lost_passes == "infeasible" and cfg.replace(lost_passes=False).lost_passes == "off"
 
     xc = make_experience_certificates(env, cfg)
     params = xc.init(jax.random.PRNGKey(0))
     last = params["params"]["MLP_0"]["Dense_2"]
-    params = {"params": {**params["params"], "MLP_0": {**params["params"]["MLP_0"], "Dense_2": {
-        "kernel": 10.0 * last["kernel"], "bias": last["bias"] - 50.0}}}}  # h << 0, varying with a
-    keys = jax.random.split(jax.random.PRNGKey(3), 16)
+
+    def shifted(scale, bias):  # h = scale * (the last layer's pre-bias output) + its bias + bias
+        return {"params": {**params["params"], "MLP_0": {**params["params"]["MLP_0"], "Dense_2": {
+            "kernel": scale * last["kernel"], "bias": last["bias"] + bias}}}}
+
+    keys = jax.random.split(jax.random.PRNGKey(3), 64)
     x = jax.vmap(env.reset)(keys)
     bufs = xc.init_buffers(jax.vmap(xc.observe)(x)).replace(unsafe_seen=jnp.ones(()))
-    a_nom = jax.random.uniform(jax.random.PRNGKey(4), (16, 2), minval=-1.0, maxval=1.0)
-    # Two filters: the default one, and one with neither the lost pass nor an open gate.
-    strict = cfg.replace(lost_passes=False, arm_accuracy=0.5)
+    a_nom = jax.random.uniform(jax.random.PRNGKey(4), (64, 2), minval=-1.0, maxval=1.0)
+    off = cfg.replace(lost_passes="off", arm_accuracy=0.5)
+    outside = cfg.replace(lost_passes="outside")
     filters = {c: jax.jit(jax.vmap(make_step_filter(c, env, xc), in_axes=(None, None, 0, 0)))
-               for c in (cfg, strict)}
-    for c, acc, armed in ((cfg, 0.0, True), (strict, 1.0, True), (strict, 0.4, False)):
-        a, info = filters[c](params, bufs.replace(accuracy=jnp.asarray(acc, jnp.float32)), x, a_nom)
-        moved = np.any(np.asarray(a) != np.asarray(a_nom), axis=-1)
-        assert np.all(np.asarray(info["barrier_value"]) < 0) or not armed
+               for c in (cfg, off, outside)}
+    deep, mixed = shifted(10.0, -50.0), shifted(1.0, -0.3)  # h << 0 everywhere; h of both signs
+    for c, p, acc, armed in ((cfg, deep, 0.0, True), (off, deep, 1.0, True), (off, deep, 0.4, False),
+                             (cfg, mixed, 0.0, True), (off, mixed, 1.0, True), (outside, mixed, 0.0, True)):
+        a, info = jax.device_get(filters[c](p, bufs.replace(accuracy=jnp.asarray(acc, jnp.float32)), x, a_nom))
+        moved = np.any(a != np.asarray(a_nom), axis=-1)
+        lost = info["barrier_value"] <= 0
+        feasible = info["feasible"] > 0
+        if p is deep:
+            assert lost.all() and (not feasible.any() or not armed)
+        else:  # safe, lost and feasible, lost and infeasible: every branch below is exercised
+            assert (~lost).any() and (lost & feasible).any() and (lost & ~feasible).any()
         if not armed:  # below `arm_accuracy`: everything passes, reported as unfiltered
-            assert not moved.any() and np.all(np.asarray(info["feasible"]) == 1)
-        elif c.lost_passes:  # lost: the proposal passes, no intervention counted
-            assert np.all(np.asarray(info["feasible"]) == 0)
-            assert not moved.any() and np.all(np.asarray(info["intervened"]) == 0)
-        else:  # the candidate of largest c
-            assert np.all(np.asarray(info["feasible"]) == 0)
-            assert moved.all() and np.all(np.asarray(info["intervened"]) == 1)
+            assert not moved.any() and np.all(feasible)
+            continue
+        passed = {"infeasible": lost & ~feasible, "outside": lost, "off": np.zeros_like(lost)}[c.lost_passes]
+        assert not moved[passed].any() and np.all(info["intervened"][passed] == 0)  # no intervention counted
+        if c.lost_passes == "off":  # lost and infeasible: the candidate of largest c, a change
+            assert np.all(moved[lost & ~feasible]) and np.all(info["intervened"][lost & ~feasible] == 1)
+        if p is mixed:  # the filter still acts inside {h > 0} and, unless passed, outside it
+            assert moved[~lost].any() and (c.lost_passes == "outside" or moved[lost & feasible].any())
 
 
 def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():

@@ -412,7 +412,7 @@ def step_path():
 def run_step_recipe(recipe, tally):
     """One recipe through the step path: five barriers, one batch each, every property checked."""
     fn, shapes, cfg = step_path()
-    assert cfg.lost_passes  # the trainer's default: a lost state passes the proposal
+    assert cfg.lost_passes == "infeasible"  # the trainer's default: a lost state passes the proposal
     bparams = initial_params(shapes, recipe["seed"])
     s0, snap, a_nom, goal, _ = draw_batch(recipe["seed"] + 1, recipe)
     for barrier, params in barrier_variants(bparams, recipe, 0.0).items():
