@@ -27,7 +27,7 @@ CERT_SOURCES = ("auto", "model", "experience")
 MOTIONS = ("auto", "continuous", "discrete")
 SWITCHES = ("auto", "on", "off")
 SHUFFLES = ("sort", "feistel")
-# fields that were bools and are now switches: a bool is read as (False, True) -> these
+# fields that were bools and are now string choices: a bool is read as (False, True) -> these
 _WERE_BOOLS = {"keep_best_violation_free": ("off", "on"), "lost_passes": ("off", "infeasible")}
 LOST_PASSES = ("off", "infeasible", "outside")
 
