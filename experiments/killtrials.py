@@ -37,7 +37,7 @@ TINY_FLAGS = [
     "--set", "replay_size=512", "--set", "cert_batch=64",
 ]
 TINY_RUN = ["--env=unicycle", "--algo=nblc", "--seeds=2", *TINY_FLAGS]
-TIMINGS = ("wall_s", "compile_s", "train_s", "train_env_steps_per_s")
+TIMINGS = ("wall_s", "compile_s", "programs_loaded", "train_s", "train_env_steps_per_s")
 WALL_COLUMNS = ("wall_s", "process_s")  # curves.csv's clocks
 
 

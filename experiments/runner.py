@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nblc_jax import metrics as M
-from nblc_jax import multihost
+from nblc_jax import multihost, program_cache
 from nblc_jax import sharding
 from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer, CheckpointWriteError
 from nblc_jax.config import Config
@@ -37,7 +37,7 @@ from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
 from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
-from nblc_jax.xla_options import jit
+from nblc_jax.xla_options import compiler_options, jit
 
 from experiments.run import process_age
 
@@ -78,6 +78,7 @@ class Run:
         self.mesh = sharding.make_mesh(self.seeds)
         self.trainer = make_trainer(config, env, self.mesh)
         self.timings = {"compile_s": 0.0, "train_s": 0.0}
+        self.programs_loaded = None  # of the 4 programs, how many came traced from disk (None: cache off)
         self.selected_steps = None  # keep_best: env steps of each seed's chosen evaluation
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
         if self.cert_source is not None:
@@ -120,49 +121,84 @@ class Run:
             print(f"error: {msg}", file=sys.stderr, flush=True)
 
     def _compile_all(self, keys):
-        """Compiles init, a chunk's iterations, the evaluation and a chunk's close concurrently
-        (XLA compiles outside the GIL).
+        """Compiles init, a chunk's iterations, the evaluation and a chunk's close, the XLA
+        compiles concurrently (they run outside the GIL); compile_s counts all of it, tracing
+        included.
 
         All are lowered from the abstract training state, so none of them waits for another. The
         evaluation is its own program, not inlined in the chunk: the env step and the filter it
-        holds are compiled once for all evaluations. On several devices every program's state is
-        pinned to one placement (`sharding.seed_shardings`), so a chunk's output is its next input.
+        holds are compiled once for all evaluations. Where `_program_dir` names a directory the
+        traced programs come from there when a run of the same code, config and shapes stored
+        them (`nblc_jax.program_cache`). On several devices every program's state is pinned to
+        one placement (`sharding.seed_shardings`), so a chunk's output is its next input.
         """
         from concurrent.futures import ThreadPoolExecutor
 
         tr = self.trainer
         vmap = functools.partial(sharding.seed_vmap, mesh=self.mesh)
-        init = vmap(tr.init, out_axes=SEED_AXES)
-        abstract = jax.eval_shape(init, keys)
-        t0 = time.perf_counter()
-        evaluate = vmap(tr.evaluate, in_axes=(SEED_AXES, 0))
-        ev = jax.eval_shape(evaluate, abstract, keys)
-        pin = {"init": {}, "iterate": {}, "evaluate": {}, "close": {}}
-        if self.mesh.size > 1:
-            state = sharding.seed_shardings(abstract, SEED_AXES, self.mesh)
-            split = sharding.seed_shardings(keys, 0, self.mesh)
-            ev_split = sharding.seed_shardings(ev, 0, self.mesh)
-            abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                                    abstract, state)
-            pin = {"init": {"out_shardings": state},
-                   "iterate": {"in_shardings": (state,), "out_shardings": state},
-                   "evaluate": {"in_shardings": (state, split), "out_shardings": ev_split},
-                   "close": {"in_shardings": (state, ev_split, sharding.replicated(self.mesh)),
-                             "out_shardings": (state, split)}}
-        jobs = {
-            "init": (init, (keys,)),
-            "iterate": (vmap(tr.train_iters, in_axes=(SEED_AXES,), out_axes=SEED_AXES), (abstract,)),
-            "evaluate": (evaluate, (abstract, keys)),
-            "close": (vmap(tr.close_chunk, in_axes=(SEED_AXES, 0, None), out_axes=(SEED_AXES, 0)),
-                      (abstract, ev, jax.ShapeDtypeStruct((), jnp.bool_))),
+        programs = {
+            "init": vmap(tr.init, out_axes=SEED_AXES),
+            "iterate": vmap(tr.train_iters, in_axes=(SEED_AXES,), out_axes=SEED_AXES),
+            "evaluate": vmap(tr.evaluate, in_axes=(SEED_AXES, 0)),
+            "close": vmap(tr.close_chunk, in_axes=(SEED_AXES, 0, None), out_axes=(SEED_AXES, 0)),
         }
-        compiled = {}
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            futures = {k: pool.submit(lambda k, f, a: jit(f, **pin[k]).lower(*a).compile(), k, f, a)
-                       for k, (f, a) in jobs.items()}
-            compiled.update({k: fut.result() for k, fut in futures.items()})
+        flag = jax.ShapeDtypeStruct((), jnp.bool_)
+        t0 = time.perf_counter()
+        directory = self._program_dir()
+        with ThreadPoolExecutor(len(programs)) as pool:
+            if directory is not None:
+                futures, loaded = {}, []
+
+                def prepare(name, *args):
+                    prog = program_cache.prepare(programs[name], args, name=name, directory=directory,
+                                                 description=self._program_description())
+                    futures[name] = pool.submit(prog.compile, compiler_options=compiler_options())
+                    loaded.append(prog.loaded)
+                    return prog.out
+
+                abstract = prepare("init", keys)
+                prepare("iterate", abstract)  # the longest compile: started first
+                ev = prepare("evaluate", abstract, keys)
+                prepare("close", abstract, ev, flag)
+                self.programs_loaded = sum(loaded)
+            else:
+                abstract = jax.eval_shape(programs["init"], keys)
+                ev = jax.eval_shape(programs["evaluate"], abstract, keys)
+                pin = {name: {} for name in programs}
+                if self.mesh.size > 1:
+                    state = sharding.seed_shardings(abstract, SEED_AXES, self.mesh)
+                    split = sharding.seed_shardings(keys, 0, self.mesh)
+                    ev_split = sharding.seed_shardings(ev, 0, self.mesh)
+                    abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                            abstract, state)
+                    pin = {"init": {"out_shardings": state},
+                           "iterate": {"in_shardings": (state,), "out_shardings": state},
+                           "evaluate": {"in_shardings": (state, split), "out_shardings": ev_split},
+                           "close": {"in_shardings": (state, ev_split, sharding.replicated(self.mesh)),
+                                     "out_shardings": (state, split)}}
+                args = {"init": (keys,), "iterate": (abstract,), "evaluate": (abstract, keys),
+                        "close": (abstract, ev, flag)}
+                futures = {name: pool.submit(lambda n: jit(programs[n], **pin[n]).lower(*args[n]).compile(), name)
+                           for name in programs}
+            compiled = {name: fut.result() for name, fut in futures.items()}
         self.timings["compile_s"] += time.perf_counter() - t0
         return compiled
+
+    def _program_dir(self) -> str | None:
+        """Where traced programs are kept: `programs/` in JAX's compilation cache directory, for a
+        registered task or a `brax:` env on one device of one process; None (trace afresh) where
+        the cache is off, or for an env loaded by path, whose files the key cannot see."""
+        base = jax.config.jax_compilation_cache_dir
+        env = str(self.meta["env"])
+        if (not base or self.mesh.size > 1 or jax.process_count() > 1 or not program_cache.available()
+                or (":" in env and not env.startswith("brax:"))):
+            return None
+        return os.path.join(base, "programs")
+
+    def _program_description(self) -> dict[str, Any]:
+        """What, besides code and shapes, the traced programs depend on (`program_cache.program_key`)."""
+        return {"config": self.config.to_dict(), "env": self.meta["env"],
+                "env_kwargs": self.meta.get("env_kwargs") or {}, "cost_only": bool(self.meta.get("cost_only"))}
 
     def _evaluate(self, ts, stream: int, to_host: bool = True):
         """Per-episode arrays (seeds, episodes) from the compiled evaluation, keys from `stream`."""
@@ -430,6 +466,7 @@ class Run:
             "total_env_steps": self.config.env_steps_per_seed * self.seeds,
             "wall_s": wall_before + time.perf_counter() - t_start,
             "compile_s": self.timings["compile_s"],
+            "programs_loaded": self.programs_loaded,
             "train_s": self.timings["train_s"],
         }
         if final is not None:

@@ -313,6 +313,10 @@ def test_resume_after_a_kill_is_bit_identical(finished_run, tmp_path):
     assert "resuming" in res.stdout, where
     assert summary_without_timings(out) == summary_without_timings(reference)
     assert curves_without_wall(out) == curves_without_wall(reference)
+    # The reference stored its traced programs (the suite's cache directory): the resumed run
+    # ran them from disk, and to the same files.
+    with open(out / "summary.json") as f:
+        assert json.load(f)["programs_loaded"] == 4
 
 
 def test_a_full_disk_stops_in_one_line_and_loses_nothing(finished_run, tmp_path):
