@@ -171,13 +171,15 @@ def _core_input(ts: TrainState) -> TrainState:
 
 
 def _shared_core(parts: Parts) -> Callable[[TrainState], tuple[TrainState, dict, dict]]:
-    """`jax.jit(partial(iteration_core, parts))`, one per Parts. jit keeps the trace of its
-    function per input structure, so `init_state`'s shape probe and the training loop trace an
-    iteration once, not twice (the largest piece of a run's tracing). Kept in the frozen
-    instance's __dict__, as functools.cached_property would."""
+    """`jax.jit(partial(iteration_core, parts), inline=True)`, one per Parts. jit keeps the
+    trace of its function per input structure, so `init_state`'s shape probe and the training
+    loop trace an iteration once, not twice (the largest piece of a run's tracing); inlined, it
+    leaves the programs as they are without it (the same results to the bit; a call boundary
+    changes XLA's float rounding on some tasks). Kept in the frozen instance's __dict__, as
+    functools.cached_property would."""
     core = parts.__dict__.get("_iteration_core")
     if core is None:
-        core = parts.__dict__.setdefault("_iteration_core", jax.jit(functools.partial(iteration_core, parts)))
+        core = parts.__dict__.setdefault("_iteration_core", jax.jit(functools.partial(iteration_core, parts), inline=True))
     return core
 
 
