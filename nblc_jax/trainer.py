@@ -147,12 +147,9 @@ def init_state(parts: Parts, key: Array) -> TrainState:
     if config.keep_best:
         ts = ts.replace(best=Best(params, ts.obs_stats, filter_view(parts, bufs), jnp.asarray(-jnp.inf),
                                   jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32), jnp.asarray(False)))
-    # Give the metrics dict and the health flags their final structure so that scans see a fixed
-    # carry. The shape probe traces `iteration`'s core on plain shapes (no sharding annotation),
-    # as the training loop meets them, so that the loop's trace reuses it.
-    plain = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.aval.weak_type),
-                         _core_input(ts))
-    _, metrics, flags = jax.eval_shape(_shared_core(parts), plain)
+    # Give the metrics dict and the health flags their final structure so that scans see a fixed carry.
+    metrics, flags = jax.eval_shape(lambda t: (lambda n: (n.loss_metrics, n.health.flags))(iteration(parts, t)),
+                                    ts.replace(loss_metrics=None))
     return ts.replace(loss_metrics=jax.tree.map(jnp.zeros_like, metrics),
                       health=Health(jnp.asarray(-1, jnp.int32), jax.tree.map(jnp.zeros_like, flags)))
 
@@ -160,32 +157,6 @@ def init_state(parts: Parts, key: Array) -> TrainState:
 # ---------------------------------------------------------------------------- one iteration
 def iteration(parts: Parts, ts: TrainState) -> TrainState:
     """One rollout and the update on it (the module docstring's stages 1-5)."""
-    new, metrics, flags = _shared_core(parts)(_core_input(ts))
-    health = ts.health.record(ts.iteration, flags) if ts.health is not None else Health(ts.iteration, flags)
-    return new.replace(loss_metrics=metrics, health=health, best=ts.best)
-
-
-def _core_input(ts: TrainState) -> TrainState:
-    """What an iteration reads of ts: all but what it only writes or passes through."""
-    return ts.replace(loss_metrics=None, health=None, best=None)
-
-
-def _shared_core(parts: Parts) -> Callable[[TrainState], tuple[TrainState, dict, dict]]:
-    """`jax.jit(partial(iteration_core, parts), inline=True)`, one per Parts. jit keeps the
-    trace of its function per input structure, so `init_state`'s shape probe and the training
-    loop trace an iteration once, not twice (the largest piece of a run's tracing); inlined, it
-    leaves the programs as they are without it (the same results to the bit; a call boundary
-    changes XLA's float rounding on some tasks). Kept in the frozen instance's __dict__, as
-    functools.cached_property would."""
-    core = parts.__dict__.get("_iteration_core")
-    if core is None:
-        core = parts.__dict__.setdefault("_iteration_core", jax.jit(functools.partial(iteration_core, parts), inline=True))
-    return core
-
-
-def iteration_core(parts: Parts, ts: TrainState) -> tuple[TrainState, dict[str, Array], dict[str, Array]]:
-    """`iteration` on `_core_input(ts)`: (the next state without its metrics and health, the
-    loss metrics, the health flags)."""
     config, spec = parts.config, parts.spec
     key, k_roll, k_sgd, k_rep = jax.random.split(ts.key, 4)
     env_carry, traj = collect(parts, ts, k_roll)
@@ -202,6 +173,7 @@ def iteration_core(parts: Parts, ts: TrainState) -> tuple[TrainState, dict[str, 
         metrics["lagrange/episode_cost"] = lagrange.episode_cost
     lagrange_terms = {name: ~jnp.isfinite(v) for name, v in metrics.items() if name.startswith("lagrange/")}
     flags = finite_checks(ts.params, traj, {**loss_flags, **lagrange_terms}, params)
+    health = ts.health.record(ts.iteration, flags) if ts.health is not None else Health(ts.iteration, flags)
     return TrainState(
         params=params,
         opt_state=opt_state,
@@ -212,10 +184,10 @@ def iteration_core(parts: Parts, ts: TrainState) -> tuple[TrainState, dict[str, 
         key=key,
         iteration=ts.iteration + 1,
         totals=count_totals(ts.totals, traj),
-        loss_metrics=None,
-        best=None,
-        health=None,
-    ), metrics, flags
+        loss_metrics=metrics,
+        best=ts.best,
+        health=health,
+    )
 
 
 def finite_checks(params_in, traj: Transition, loss_flags: dict[str, Array], params_out) -> dict[str, Array]:
