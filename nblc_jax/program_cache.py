@@ -64,6 +64,13 @@ def _system_dirs() -> tuple[str, ...]:
 
 
 @functools.cache
+def _outside_system(path: str) -> str | None:
+    """The real path of a module file outside the interpreter's directories, else None."""
+    real = os.path.realpath(path)
+    return None if real.startswith(_system_dirs()) else real
+
+
+@functools.cache
 def _file_digest(path: str, mtime_ns: int, size: int) -> str:
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
@@ -78,13 +85,12 @@ def code_fingerprint() -> str:
             h.update(f"{name}={importlib.metadata.version(name)};".encode())
         except importlib.metadata.PackageNotFoundError:
             h.update(f"{name}=-;".encode())
-    system, files = _system_dirs(), set()
+    files = set()
     for module in list(sys.modules.values()):
         path = getattr(module, "__file__", None)
-        if path and path.endswith(".py"):
-            real = os.path.realpath(path)
-            if not real.startswith(system) and os.path.isfile(real):
-                files.add(real)
+        real = _outside_system(path) if path and path.endswith(".py") else None
+        if real is not None and os.path.isfile(real):
+            files.add(real)
     for path in sorted(files):
         st = os.stat(path)
         h.update(f"{path}:{_file_digest(path, st.st_mtime_ns, st.st_size)};".encode())
