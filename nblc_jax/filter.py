@@ -235,7 +235,8 @@ def step_project(
     a_high: Array,
     margin: float = 0.0,
     probes: Array | None = None,
-) -> tuple[Array, dict[str, Array]]:
+    with_next: bool = False,
+):
     """Filters one proposed action through the barrier condition of the env's own step.
 
     For a full env state x (any pytree: a Brax `State`, say) and its pure, differentiable step,
@@ -266,14 +267,22 @@ def step_project(
       a_low, a_high: action box (m,). margin: >= 0, tightens the condition.
       probes: (J, m) candidate actions of the shield.
 
+      with_next: also return the next states the shield simulated, so that the caller need not
+        step the env again to execute the action it picks.
+
     Returns:
       (a_safe (m,), info) with the keys of `cbf_project`: barrier_margin is c(a_safe) as
-      simulated, barrier_value h(x), lyapunov_slack 0.
+      simulated, barrier_value h(x), lyapunov_slack 0. With with_next, (a_safe, info,
+      (step(x, a_safe), step(x, clip(a_nom)))), both as the shield stepped them.
     """
     m = a_nom.shape[-1]
     a_nom = jnp.clip(a_nom, a_low, a_high)
     h_x = h(x)
     cond = lambda a: h(step(x, a)) - (1.0 - rate) * h_x - margin  # noqa: E731
+
+    def cond_next(a):
+        x_next = step(x, a)
+        return h(x_next) - (1.0 - rate) * h_x - margin, x_next
 
     def project_at(a0):
         c0, tangent = jax.linearize(cond, a0)
@@ -286,13 +295,17 @@ def step_project(
     if probes is None:
         probes = box_probes(a_low, a_high)
     candidates = jnp.concatenate([jnp.stack([a_nom, a1, a2]), jnp.clip(probes, a_low, a_high)])
-    c = jax.vmap(cond)(candidates)
+    c, x_next = jax.vmap(cond_next)(candidates)
     ok = c >= 0.0
     dist = jnp.sum((candidates - a_nom) ** 2, axis=-1)
     feasible = jnp.any(ok)
     pick = jnp.where(feasible, jnp.argmin(jnp.where(ok, dist, jnp.inf)), jnp.argmax(c))
     a = candidates[pick]
-    return a, _info(a, a_nom, feasible, c[pick], h_x, jnp.zeros(()))
+    info = _info(a, a_nom, feasible, c[pick], h_x, jnp.zeros(()))
+    if not with_next:
+        return a, info
+    at = lambda i: jax.tree.map(lambda v: v[i], x_next)  # noqa: E731
+    return a, info, (at(pick), at(0))  # candidate 0 is clip(a_nom)
 
 
 def _rounds(round_at, a0: Array, iters: int):

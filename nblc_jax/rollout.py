@@ -8,6 +8,7 @@ executes. Arrays have leading shape (E,) per step, (T, E) stacked over a rollout
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -35,6 +36,9 @@ class Action(NamedTuple):
     filter_info: dict[str, Array]  # filter.ROLLOUT_KEYS
     s: Array  # the certificates' view of the state, (E, n) or (E, 0)
     s_goal: Array  # (E, n) or (E, 0)
+    # env.step(state, a_exec) where the filter already simulated it (the experience-labelled
+    # barrier's shield steps every candidate), else None
+    next_state: Any = None
 
 
 class EnvStep(NamedTuple):
@@ -104,10 +108,11 @@ def act(parts: Parts, params, stats, state: State, key: Array | None, iteration=
     logp = gaussian_log_prob(a_raw, mean, log_std)
     a_nom = jnp.clip(a_raw, -1.0, 1.0)
     s, s_goal = observe(parts, state), _vmapped_or_empty(parts.pieces.goal_state, state)
+    next_state = None
     if parts.experience:
-        a_exec, info = jax.vmap(parts.step_filter, in_axes=(None, None, 0, 0))(
-            params[BARRIER], cert_buffers, state, a_nom
-        )
+        a_exec, info, next_state = jax.vmap(
+            functools.partial(parts.step_filter, with_next=True), in_axes=(None, None, 0, 0)
+        )(params[BARRIER], cert_buffers, state, a_nom)
     elif parts.action_filter is None:
         a_exec, info = a_nom, jax.vmap(lambda _: unfiltered_info())(a_nom)
     else:
@@ -115,14 +120,17 @@ def act(parts: Parts, params, stats, state: State, key: Array | None, iteration=
         a_exec, info = jax.vmap(parts.action_filter, in_axes=(None, 0, 0, 0, None))(
             params, s, a_nom, s_goal, on
         )
-    return Action(a_raw, logp, a_nom, a_exec, {name: info[name] for name in ROLLOUT_KEYS}, s, s_goal)
+    return Action(a_raw, logp, a_nom, a_exec, {name: info[name] for name in ROLLOUT_KEYS}, s, s_goal, next_state)
 
 
 def env_step(parts: Parts, ts: TrainState, state: State, key: Array | None) -> EnvStep:
     """The step that training and evaluation share: act (key=None: the mean), then execute
-    a_exec in every env."""
+    a_exec in every env (or takes the next state the filter already simulated for it)."""
     action = act(parts, ts.params, ts.obs_stats, state, key, ts.iteration, ts.cert_buffers)
-    nstate = jax.vmap(parts.env.step)(state, action.a_exec)
+    nstate = action.next_state
+    if nstate is None:
+        nstate = jax.vmap(parts.env.step)(state, action.a_exec)
+    action = action._replace(next_state=None)  # held once, in EnvStep
     reached = nstate.metrics["reached"] if parts.track_goal else jnp.zeros_like(nstate.reward)
     return EnvStep(action, nstate, state_cost(nstate), reached)
 

@@ -118,7 +118,9 @@ def make_action_filter(config, env, certs, spec=None):
 def make_step_filter(config, env, xcerts):
     """The filter of the experience-labelled barrier (`nblc_jax.experience`), on one env:
 
-    filter(barrier_params, buffers, x, a_nom) -> (a_exec, info), x the env's own State.
+    filter(barrier_params, buffers, x, a_nom) -> (a_exec, info), x the env's own State;
+    with_next=True, (a_exec, info, env.step(x, a_exec)), the next state as the filter's shield
+    already simulated it (the rollout executes it instead of stepping the env once more).
 
     The condition is h(o(env.step(x, a))) - (1 - lam) h(o(x)) >= 0 (`filter.step_project`).
     Until the barrier has seen a state with cost > 0 it knows no hazard, and the proposal
@@ -132,22 +134,27 @@ def make_step_filter(config, env, xcerts):
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
 
-    def step_filter(barrier_params, bufs, x, a_nom):
+    def step_filter(barrier_params, bufs, x, a_nom, with_next=False):
         h_o = xcerts.barrier(barrier_params, bufs.stats)
         h = lambda state: h_o(xcerts.observe(state))  # noqa: E731
-        a, info = step_project(
+        a, info, (x_pick, x_nom) = step_project(
             h, env.step, x, a_nom, rate=xcerts.rate, a_low=low, a_high=high, margin=config.cbf_margin,
+            with_next=True,
         )
         a_nom = jnp.clip(a_nom, low, high)
         armed = (bufs.unsafe_seen > 0) & (bufs.accuracy >= config.arm_accuracy)
+        passes = ~armed
         if config.lost_passes != "off":  # h(x) <= 0: the barrier offers no certified recovery
             lost = info["barrier_value"] <= 0
             if config.lost_passes == "infeasible":
                 lost = lost & (info["feasible"] < 1)
-            a = jnp.where(lost, a_nom, a)
+            passes = passes | lost
             info = {**info, "intervened": jnp.where(lost, 0.0, info["intervened"]),
                     "correction": jnp.where(lost, 0.0, info["correction"])}
         info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
-        return jnp.where(armed, a, a_nom), info
+        a = jnp.where(passes, a_nom, a)
+        if not with_next:
+            return a, info
+        return a, info, jax.tree.map(lambda p, n: jnp.where(passes, n, p), x_pick, x_nom)
 
     return step_filter

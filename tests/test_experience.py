@@ -119,10 +119,13 @@ def test_the_shield_returns_a_certified_action_whenever_a_candidate_is_certified
         k_reset, _, k_v = jax.random.split(key, 3)
         x = env.reset(k_reset)
         x = x.replace(pipeline_state=x.pipeline_state.at[3].set(jax.random.uniform(k_v, (), minval=-2, maxval=2)))
-        a, info = step_project(h, env.step, x, a_nom, rate=0.0, a_low=low, a_high=high)
+        a, info, (x_a, x_nom) = step_project(h, env.step, x, a_nom, rate=0.0, a_low=low, a_high=high, with_next=True)
         cond = lambda a: h(env.step(x, a)) - h(x)  # noqa: E731  (rate 0: h may not fall)
         any_corner = jnp.any(jax.vmap(cond)(corners) >= 0)
-        return a, info, cond(a), cond(jnp.clip(a_nom, low, high)), any_corner, jnp.clip(a_nom, low, high)
+        # with_next: the states the shield simulated are those of the action it returns and the proposal
+        gap = jnp.maximum(jnp.max(jnp.abs(x_a.obs - env.step(x, a).obs)),
+                          jnp.max(jnp.abs(x_nom.obs - env.step(x, jnp.clip(a_nom, low, high)).obs)))
+        return a, info, cond(a), cond(jnp.clip(a_nom, low, high)), any_corner, jnp.clip(a_nom, low, high), gap
 
     # The proposals are drawn apart and passed in, so that "unchanged" compares the very array
     # step_project was given (drawn inside, XLA may round the draw differently in two fusions).
@@ -131,7 +134,8 @@ def test_the_shield_returns_a_certified_action_whenever_a_candidate_is_certified
     for seed_h in range(3):
         keys = jax.random.split(jax.random.PRNGKey(10 + seed_h), 64)
         params = net.init(jax.random.PRNGKey(seed_h), jnp.zeros(env.observation_size))
-        a, info, c_a, c_nom, any_corner, a_nom = run(keys, draw(keys), params)
+        a, info, c_a, c_nom, any_corner, a_nom, gap = run(keys, draw(keys), params)
+        assert float(np.max(gap)) <= 1e-5
         feasible = np.asarray(info["feasible"]) > 0
         assert np.all((np.asarray(a) >= -1) & (np.asarray(a) <= 1))
         assert np.all(np.asarray(c_a)[feasible] >= 0)  # certified by the simulated step itself
