@@ -264,7 +264,8 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
 
     Motion may come as continuous-time `dynamics` or, failing that, the env's differentiable
     discrete step `integrate` with its `dt`; `motion` (the config field) "continuous" asks for
-    the first, "discrete" for the second. A missing `goal_state` is not an error: the
+    the first, "discrete" for the second; a barrier learned from experience always conditions
+    on the env's step, so "continuous" is an error there. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.parts.effective_spec`) and the run says so.
     """
     if spec.needs_cost and not reports_cost(env):
@@ -290,6 +291,11 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
     missing = pieces.missing(needs)
     if spec.barrier == "oracle" or source == "model" or lyapunov:
         missing = sorted(set(missing) | set(pieces.missing_motion(motion)))
+    elif source == "experience" and motion == "continuous":
+        raise EnvError(
+            "motion=continuous does not apply to a barrier learned from experience: its filter "
+            "conditions on the env's own step (discrete time); leave motion at auto"
+        )
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

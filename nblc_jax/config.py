@@ -105,7 +105,8 @@ class Config:
     correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
     filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
     # how the barrier and Lyapunov conditions see the motion: auto | continuous (the env's
-    # dynamics at the step's start) | discrete (through the env's own step, integrate)
+    # dynamics at the step's start) | discrete (through the env's own step, integrate); a
+    # barrier learned from experience always conditions on env.step (continuous is refused)
     motion: str = "auto"
     # ---- certificates
     cert_source: str = "auto"  # auto | model (labels from the env's model) | experience (cost only)

@@ -190,6 +190,8 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
     with pytest.raises(envs.EnvError, match="constraint"):  # the model source needs its pieces
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "model")
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
+    with pytest.raises(envs.EnvError, match="motion=continuous"):  # its filter steps the env
+        envs.check_compatible(wrapped, cfg.spec, "unicycle", "auto", "continuous")
     # a task's certificate settings are the model source's: cost-only keeps its episode only
     assert "barrier_buffer" in envs.default_overrides("quadrotor")
     assert envs.default_overrides("quadrotor", cost_only=True) == {"episode_length": 200}
