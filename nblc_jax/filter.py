@@ -278,11 +278,11 @@ def step_project(
     m = a_nom.shape[-1]
     a_nom = jnp.clip(a_nom, a_low, a_high)
     h_x = h(x)
-    cond = lambda a: h(step(x, a)) - (1.0 - rate) * h_x - margin  # noqa: E731
-
     def cond_next(a):
         x_next = step(x, a)
         return h(x_next) - (1.0 - rate) * h_x - margin, x_next
+
+    cond = lambda a: cond_next(a)[0]  # noqa: E731
 
     def project_at(a0):
         c0, tangent = jax.linearize(cond, a0)
