@@ -127,19 +127,18 @@ def barrier_steps(parts: Parts, params, opt_state, bufs, key: Array):
     if not config.cert_extra_steps:
         return params, opt_state
 
-    def barrier_step(carry, k_batch):
-        params, opt_state = carry
+    def barrier_step(carry, k_batch):  # the certificates and their optimiser state: all that moves
+        cert, cert_state = carry
         batch = xcerts.sample_batch(k_batch, bufs)
 
         def loss(cert):
             return xcerts.barrier_loss(cert[BARRIER], bufs.stats, batch)[0]
 
-        cert = split_params(params)[1]
-        cert, cert_state = step_certs(parts.opts, cert, opt_state["cert"], jax.grad(loss)(cert))
-        return ({**params, **cert}, {**opt_state, "cert": cert_state}), None
+        return step_certs(parts.opts, cert, cert_state, jax.grad(loss)(cert)), None
 
     keys = jax.random.split(jax.random.fold_in(key, 1), config.cert_extra_steps)
-    return jax.lax.scan(barrier_step, (params, opt_state), keys)[0]
+    cert, cert_state = jax.lax.scan(barrier_step, (split_params(params)[1], opt_state["cert"]), keys)[0]
+    return {**params, **cert}, {**opt_state, "cert": cert_state}
 
 
 def minibatch_step(parts: Parts, obs_stats, bufs, lagrange_value: Array, with_certs: bool, carry, xs):
