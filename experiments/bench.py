@@ -709,7 +709,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
+        kept = f" (what it measured is in {args.out})" if tts and args.out and os.path.exists(args.out) else ""
+        print(f"error: interrupted{kept}", file=sys.stderr)
         return 130
     if "runs" in result:
         summarise(result)

@@ -282,10 +282,19 @@ def bench_time_to_safe(args) -> dict:
     through `experiments.run --no-compile-cache`, Brax's PPO through `brax_curve`, one process per
     seed), one contender at a time, and the first evaluation meeting the bar is read from its
     curve: seconds from process start (curves.csv's process_s), env steps, compile and total wall."""
+    import copy
     import shutil
 
     root = tempfile.mkdtemp(prefix="nblc-time-to-safe-")
-    tasks = {}
+    machine, tasks = _machine_of(args.child_env), {}
+
+    def result(partial=None):
+        return {"suite": "time-to-safe", "tasks": tasks, **({"partial": partial} if partial else {}),
+                "bar": {"reach": REACH_BAR, "return_fraction": RETURN_FRACTION, "violations": 0,
+                        "on": "every seed at one evaluation (all_seeds); each seed alone (per_seed)"},
+                "compile_cache": "off: our runs with --no-compile-cache, Brax's with jax_compilation_cache_dir None",
+                "machine": machine}
+
     try:
         for task in args.env.split(","):
             contenders = {}
@@ -296,15 +305,25 @@ def bench_time_to_safe(args) -> dict:
                 contenders[label] = timed(task, label, args, out)
                 if "error" in contenders[label]:
                     print(f"  error: {contenders[label]['error']}", flush=True)
+                # What is measured so far survives an interrupted suite: the task scored over the
+                # contenders done (its return bar may move when the rest are in).
+                _write_json(args.out, {**result(f"{task}: {', '.join(contenders)} of {args.algos}"),
+                                       "tasks": {**tasks, task: _score(copy.deepcopy(contenders))}})
             tasks[task] = _score(contenders)
             print_time_to_safe(task, tasks[task])
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    return {"suite": "time-to-safe", "tasks": tasks,
-            "bar": {"reach": REACH_BAR, "return_fraction": RETURN_FRACTION, "violations": 0,
-                    "on": "every seed at one evaluation (all_seeds); each seed alone (per_seed)"},
-            "compile_cache": "off: our runs with --no-compile-cache, Brax's with jax_compilation_cache_dir None",
-            "machine": _machine_of(args.child_env)}
+    return result()
+
+
+def _write_json(path: str | None, obj: dict) -> None:
+    """obj as JSON at path (nothing when None), replacing the file whole or not at all."""
+    if not path:
+        return
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
 
 
 def _machine_of(env: dict) -> dict:

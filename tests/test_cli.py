@@ -435,3 +435,33 @@ def test_time_to_safe_bar_on_hand_built_curves():
     never = {**goal, "eval_violation": np.ones((2, 4)), "eval_return_mean": nan}
     assert first_at_bar(never, None) == {"all_seeds": None, "per_seed": [None, None]}
     assert first_at_bar(never, 0.0, safe=False)["all_seeds"] is None  # a NaN return never meets it
+
+
+def test_time_to_safe_keeps_what_it_measured_when_interrupted(tmp_path, monkeypatch):
+    """After each contender the suite's --out holds the task scored over the contenders done, so
+    an interrupted suite (here the second contender is interrupted) keeps the first's figures."""
+    import argparse
+
+    import numpy as np
+
+    from experiments import time_to_safe as tts
+
+    curve = {"process_s": np.array([[10.0, 20, 30]] * 2), "env_steps": np.array([[0.0, 100, 200]] * 2),
+             "eval_return_mean": np.array([[0.0, 9, 10]] * 2), "eval_violation": np.zeros((2, 3)),
+             "eval_goal_reach_rate": np.array([[0.0, 1, 1]] * 2)}
+
+    def timed(task, label, args, out):
+        if label == "ppo_lag":
+            raise KeyboardInterrupt
+        return {"curve": curve, "compile_s": 5.0, "run_wall_s": 30.0, "total_wall_s": 31.0, "seeds": 2, "command": []}
+
+    monkeypatch.setattr(tts, "_time_ours", timed)
+    monkeypatch.setattr(tts, "_machine_of", lambda env: {"cpu": "test"})
+    out = tmp_path / "tts.json"
+    args = argparse.Namespace(env="unicycle", algos="nblc,ppo_lag", out=str(out), child_env={})
+    with pytest.raises(KeyboardInterrupt):
+        tts.bench_time_to_safe(args)
+    saved = json.loads(out.read_text())
+    assert saved["partial"] == "unicycle: nblc of nblc,ppo_lag" and saved["machine"] == {"cpu": "test"}
+    nblc = saved["tasks"]["unicycle"]["contenders"]["nblc"]
+    assert nblc["to_safe"]["all_seeds"] == {"eval_index": 1, "process_s": 20.0, "env_steps": 100}
