@@ -716,8 +716,9 @@ def main(argv=None) -> int:
         summarise(result)
     result.setdefault("machine", machine())
     if args.out and multihost.is_main():
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=2)
+        from experiments.run import write_json
+
+        write_json(args.out, result)
     failed = [t for t, r in result.get("tasks", {}).items() for c in r["contenders"].values() if "error" in c]
     return 1 if failed else 0
 

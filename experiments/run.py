@@ -28,6 +28,20 @@ DEFAULT_SEEDS = 5
 _IMPORTED = time.perf_counter()  # process_age's fallback where /proc is not there
 
 
+def write_json(path: str, obj: Any, indent: int | None = 2) -> None:
+    """obj as JSON at path, replacing the file whole or not at all (a temporary beside it,
+    renamed; removed again if the write fails)."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=indent)
+        os.replace(tmp, path)
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 def process_age() -> float:
     """Seconds since this process started: on Linux from the kernel's start time of the process
     (/proc/self/stat, in clock ticks of 10 ms, against CLOCK_BOOTTIME), so interpreter start-up

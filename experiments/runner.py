@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import functools
-import json
 import os
 import sys
 import time
@@ -39,7 +38,7 @@ from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import compiler_options, jit
 
-from experiments.run import process_age
+from experiments.run import process_age, write_json
 
 CERT_SOURCE_NOTE = {
     "model": "labelled by the env's model (constraint, backup policy), pretrained before the first step",
@@ -99,17 +98,8 @@ class Run:
         return os.path.join(self.out, name)
 
     def _write_json(self, name: str, obj: Any) -> None:
-        if not self.main:
-            return
-        tmp = self._path(name + ".tmp")
-        try:
-            with open(tmp, "w") as f:
-                json.dump(obj, f, indent=2)
-            os.replace(tmp, self._path(name))
-        except OSError:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        if self.main:
+            write_json(self._path(name), obj)
 
     def _log(self, msg: str) -> None:
         if not self.quiet:

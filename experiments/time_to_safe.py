@@ -128,7 +128,7 @@ def brax_curve(env_name: str, values: str, seed: str, out: str) -> int:
     arguments (`brax_args`), compiled afresh (no persistent cache). Writes to `out` after every
     evaluation {"train_start_s", "rows": [{"process_s", "env_steps", "eval_return_mean",
     "eval_violation" (the mean episode cost), "eval_goal_reach_rate"}]}, times from process start."""
-    from experiments.run import process_age
+    from experiments.run import process_age, write_json
     from nblc_jax.compat import patch_jax_for_brax
     from nblc_jax.config import Config
     from nblc_jax.xla_options import use_compilation_cache
@@ -152,9 +152,7 @@ def brax_curve(env_name: str, values: str, seed: str, out: str) -> int:
             "process_s": process_age(), "env_steps": int(step), "eval_return_mean": float(m["eval/episode_reward"]),
             "eval_violation": float(m.get("eval/episode_cost", math.nan)),
             "eval_goal_reach_rate": None if reach is None else float(reach)})
-        with open(out + ".tmp", "w") as f:
-            json.dump(result, f)
-        os.replace(out + ".tmp", out)
+        write_json(out, result, indent=None)
 
     brax_ppo.train(environment=env, num_timesteps=cfg.env_steps_per_seed, num_evals=cfg.num_evals + 1,
                    seed=int(seed), network_factory=factory, progress_fn=progress, **brax_args(cfg))
@@ -285,6 +283,8 @@ def bench_time_to_safe(args) -> dict:
     import copy
     import shutil
 
+    from experiments.run import write_json
+
     root = tempfile.mkdtemp(prefix="nblc-time-to-safe-")
     machine, tasks = _machine_of(args.child_env), {}
 
@@ -307,23 +307,14 @@ def bench_time_to_safe(args) -> dict:
                     print(f"  error: {contenders[label]['error']}", flush=True)
                 # What is measured so far survives an interrupted suite: the task scored over the
                 # contenders done (its return bar may move when the rest are in).
-                _write_json(args.out, {**result(f"{task}: {', '.join(contenders)} of {args.algos}"),
-                                       "tasks": {**tasks, task: _score(copy.deepcopy(contenders))}})
+                if args.out:
+                    write_json(args.out, {**result(f"{task}: {', '.join(contenders)} of {args.algos}"),
+                                          "tasks": {**tasks, task: _score(copy.deepcopy(contenders))}})
             tasks[task] = _score(contenders)
             print_time_to_safe(task, tasks[task])
     finally:
         shutil.rmtree(root, ignore_errors=True)
     return result()
-
-
-def _write_json(path: str | None, obj: dict) -> None:
-    """obj as JSON at path (nothing when None), replacing the file whole or not at all."""
-    if not path:
-        return
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 def _machine_of(env: dict) -> dict:
