@@ -434,6 +434,7 @@ def machine() -> dict:
     import jax
 
     return {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+            "device_kind": jax.devices()[0].device_kind,  # the accelerator's model, e.g. "NVIDIA H100 80GB HBM3"
             "jax": jax.__version__, "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
             "cpu": _cpu_model(), "cpu_count": os.cpu_count()}
 

@@ -120,24 +120,39 @@ def shuffles(key: Array, num_epochs: int, batch: int, method: str = "sort") -> t
     return jax.vmap(lambda k: permute(k, batch))(k_perm), k_mb
 
 
+PRESAMPLED_ROWS = 1 << 15  # replayed rows `barrier_steps` draws at once, at most
+
+
 def barrier_steps(parts: Parts, params, opt_state, bufs, key: Array):
     """`cert_extra_steps` steps of the experience barrier's L_CBF alone (its optimiser):
-    (params, opt_state) after them."""
+    (params, opt_state) after them.
+
+    The steps' batches are drawn ahead of them, in one vmap over the steps' keys per group of
+    steps (the same draws as one per step; a group holds at most PRESAMPLED_ROWS rows), so that
+    the chain of dependent steps runs only the loss, its gradient and the optimiser."""
     config, xcerts = parts.config, parts.xcerts
-    if not config.cert_extra_steps:
+    n = config.cert_extra_steps
+    if not n:
         return params, opt_state
 
-    def barrier_step(carry, k_batch):  # the certificates and their optimiser state: all that moves
+    def barrier_step(carry, batch):  # the certificates and their optimiser state: all that moves
         cert, cert_state = carry
-        batch = xcerts.sample_batch(k_batch, bufs)
 
         def loss(cert):
             return xcerts.barrier_loss(cert[BARRIER], bufs.stats, batch)[0]
 
         return step_certs(parts.opts, cert, cert_state, jax.grad(loss)(cert)), None
 
-    keys = jax.random.split(jax.random.fold_in(key, 1), config.cert_extra_steps)
-    cert, cert_state = jax.lax.scan(barrier_step, (split_params(params)[1], opt_state["cert"]), keys)[0]
+    def group(carry, keys):
+        batches = jax.vmap(lambda k: xcerts.sample_batch(k, bufs))(keys)
+        return jax.lax.scan(barrier_step, carry, batches)[0], None
+
+    fits = max(PRESAMPLED_ROWS, config.cert_batch)
+    per_group = max(d for d in range(1, n + 1) if n % d == 0 and d * config.cert_batch <= fits)
+    keys = jax.random.split(jax.random.fold_in(key, 1), n)
+    keys = keys.reshape((n // per_group, per_group) + keys.shape[1:])
+    carry = (split_params(params)[1], opt_state["cert"])
+    cert, cert_state = jax.lax.scan(group, carry, keys)[0]
     return {**params, **cert}, {**opt_state, "cert": cert_state}
 
 

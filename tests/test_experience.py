@@ -1,7 +1,10 @@
 """The barrier learned from the cost alone (`nblc_jax.experience`) and its filter through the
 env's own step (`filter.step_project`): labels on a hand-built trajectory, the masked replay,
 the linearised condition against finite differences of the step, the shield, a look-ahead that
-leaves the env alone, and a cost-only env trained end to end."""
+leaves the env alone, the barrier-only steps' batches drawn ahead, and a cost-only env trained
+end to end."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +19,9 @@ from nblc_jax.experience import (
     FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts,
     transition_replay_add, transition_replay_init,
 )
+from nblc_jax import update
 from nblc_jax.filter import step_project
+from nblc_jax.optimisers import split_params, step_certs
 from nblc_jax.safety_layer import make_step_filter
 from nblc_jax.trainer import effective_spec, make_train, make_trainer
 from nblc_jax.param_keys import BARRIER
@@ -158,7 +163,7 @@ class CountingSlider(Slider):
         return nxt.replace(info={"rng": rng, "steps": state.info["steps"] + 1})
 
 
-def test_the_look_ahead_leaves_the_env_state_its_key_and_counters_alone():
+def test_the_look_ahead_leaves_the_env_state_its_key_and_counters_alone(monkeypatch):
     env = CountingSlider()
     cfg = tiny_config(algo="nblc", episode_length=1000)
     trainer = make_trainer(cfg, env)
@@ -172,6 +177,29 @@ def test_the_look_ahead_leaves_the_env_state_its_key_and_counters_alone():
     for got, want in zip(jax.tree.leaves(jax.tree.map(lambda v: v[1:], x)), jax.tree.leaves(replay)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
     np.testing.assert_array_equal(x.info["steps"][:, 0], np.arange(cfg.unroll_length))
+
+    # The barrier-only steps draw their batches ahead, in groups: the same steps as one draw
+    # inside each step (the reference loop), for one group and for several.
+    ts = jax.jit(trainer.iteration)(ts)  # replay rows to draw from
+    parts, n = trainer.parts, 6
+    parts = dataclasses.replace(parts, config=parts.config.replace(cert_extra_steps=n))
+    k = jax.random.PRNGKey(3)
+
+    def reference(params, opt_state):
+        cert, state = split_params(params)[1], opt_state["cert"]
+        for k_batch in jax.random.split(jax.random.fold_in(k, 1), n):
+            batch = parts.xcerts.sample_batch(k_batch, ts.cert_buffers)
+            grad = jax.grad(lambda c: parts.xcerts.barrier_loss(c[BARRIER], ts.cert_buffers.stats, batch)[0])(cert)
+            cert, state = step_certs(parts.opts, cert, state, grad)
+        return cert
+
+    want = jax.jit(reference)(ts.params, ts.opt_state)
+    for rows in (n * cfg.cert_batch, 2 * cfg.cert_batch):  # one group of 6 steps; three of 2
+        monkeypatch.setattr(update, "PRESAMPLED_ROWS", rows)
+        got = jax.jit(lambda p, o: update.barrier_steps(parts, p, o, ts.cert_buffers, k))(ts.params, ts.opt_state)[0]
+        for g, w in zip(jax.tree.leaves(split_params(got)[1]), jax.tree.leaves(want)):
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+        assert any(not np.allclose(g, w) for g, w in zip(jax.tree.leaves(got[BARRIER]), jax.tree.leaves(ts.params[BARRIER])))
 
 
 def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
