@@ -68,11 +68,11 @@ REGISTRY: dict[str, EnvSpec] = {
     ),
     "quadrotor": EnvSpec(
         Quadrotor,
-        # The 6-state barrier (position constraints, thrust acting through the pitch) needs a
-        # wider buffer, a gentler class-K gain and more pretraining than the planar tasks; with
-        # the defaults nblc violated more often than ppo (0.37 against 0.15 of training steps at
-        # 573k steps). Its 2 s label horizon is derived (`certificates.backup_horizon`: 40 steps).
-        {"episode_length": 200, "barrier_buffer": 0.3, "cbf_alpha": 2.0, "cert_pretrain_steps": 4000},
+        # No certificate settings of its own: its 2 s label horizon is derived
+        # (`certificates.backup_horizon`: 40 steps), and the filter's backup guard holds it
+        # where the barrier alone did not (docs/method.md; it used to need a wider buffer, a
+        # gentler class-K gain and more pretraining, and still violated on 5-9% of its steps).
+        {"episode_length": 200},
         "planar quadrotor, two thrusts, floor and a disc obstacle (analytic)",
     ),
 }
@@ -255,7 +255,8 @@ def make_from_spec(name: str, kwargs: dict[str, Any]) -> Env:
 has_cost = reports_cost  # kept under its old name
 
 
-def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motion: str = "auto") -> None:
+def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motion: str = "auto",
+                     backup_guard: str = "auto") -> None:
     """Raises EnvError when the algorithm (its `AlgoSpec`) needs a protocol piece the env lacks.
 
     The learned barrier needs only the cost where it learns from experience (`cert_source`
@@ -267,6 +268,8 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
     the first, "discrete" for the second; a barrier learned from experience always conditions
     on the env's step, so "continuous" is an error there. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.parts.effective_spec`) and the run says so.
+    `backup_guard` "on" needs a barrier learned from the model and the env's `backup_action`
+    and `integrate` (auto turns the guard on exactly there).
     """
     if spec.needs_cost and not reports_cost(env):
         raise EnvError(
@@ -296,6 +299,11 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
             "motion=continuous does not apply to a barrier learned from experience: its filter "
             "conditions on the env's own step (discrete time); leave motion at auto"
         )
+    if backup_guard == "on":
+        if source != "model":
+            raise EnvError("backup_guard=on needs a barrier learned from the env's model "
+                           "(an algorithm with a learned barrier, cert_source model or auto)")
+        missing = sorted(set(missing) | set(pieces.missing(["backup_action", "integrate"])))
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

@@ -91,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not config.spec.learns_barrier:
             raise UsageError(f"--algo={args.algo} learns no barrier; use nblc or one of its ablations with a barrier")
         env = envs.make_from_spec(args.env, {})
-        envs.check_compatible(env, config.spec, args.env, config.cert_source, config.motion)
+        envs.check_compatible(env, config.spec, args.env, config.cert_source, config.motion, config.backup_guard)
         from nblc_jax.experience import cert_source
 
         if cert_source(config, env) != "model":

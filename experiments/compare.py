@@ -215,7 +215,7 @@ def main(argv=None) -> int:
             base["num_envs"] = args.num_envs
         configs = {a: Config.from_dict({**base, "algo": a}) for a in algos}
         for a, c in configs.items():
-            envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source, c.motion)
+            envs.check_compatible(env, effective_spec(c, env), args.env, c.cert_source, c.motion, c.backup_guard)
         out = args.out or os.path.join("runs", f"compare-{args.env.replace(':', '_')}-{time.strftime('%Y%m%d-%H%M%S')}")
         writable_dir(out, "--out")
         set_up_cache(args)

@@ -196,7 +196,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
         env = envs.cost_only(env)
     from nblc_jax.trainer import effective_spec
 
-    envs.check_compatible(env, effective_spec(config, env), args.env, config.cert_source, config.motion)
+    envs.check_compatible(env, effective_spec(config, env), args.env, config.cert_source, config.motion, config.backup_guard)
     seeds = args.seeds if args.seeds is not None else DEFAULT_SEEDS
     from nblc_jax import sharding
 

@@ -54,7 +54,7 @@ CURVE_FIELDS = [
     "eval_violation_rate", "eval_goal_reach_rate", "eval_episodes_with_violation",
     "eval_reward_to_constraint",
     "train_violation_rate", "train_episode_return", "train_episodes", "intervention_rate",
-    "infeasible_rate",
+    "infeasible_rate", "guard_rate",
 ]
 
 
@@ -233,6 +233,7 @@ class Run:
                     train_episodes=int(eps),
                     intervention_rate=delta["interventions"][i] / steps,
                     infeasible_rate=delta["infeasible"][i] / steps,
+                    guard_rate=delta["guarded"][i] / steps,
                 )
             rows.append(row)
         return rows

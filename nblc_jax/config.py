@@ -108,6 +108,12 @@ class Config:
     # dynamics at the step's start) | discrete (through the env's own step, integrate); a
     # barrier learned from experience always conditions on env.step (continuous is refused)
     motion: str = "auto"
+    # model-labelled barrier: the action the filter picks is executed only if the env's backup
+    # policy, taken from the state it leads to, keeps the constraint for the labels' horizon;
+    # else the backup's own action (`safety_layer.backup_guard`). auto: on where the barrier is
+    # learned from the model, the env has `backup_action` and `integrate` and its step is not a
+    # physics engine's (MJX: the guard's simulated backup costs H env steps per step); on | off
+    backup_guard: str = "auto"
     # ---- certificates
     cert_source: str = "auto"  # auto | model (labels from the env's model) | experience (cost only)
     cert_hidden: tuple[int, ...] = (32, 32)
@@ -185,6 +191,7 @@ class Config:
         _choice("cert_source", self.cert_source, CERT_SOURCES)
         _choice("motion", self.motion, MOTIONS)
         _choice("lagrangian", self.lagrangian, SWITCHES)
+        _choice("backup_guard", self.backup_guard, SWITCHES)
         _choice("keep_best_violation_free", self.keep_best_violation_free, SWITCHES)
         _choice("shuffle", self.shuffle, SHUFFLES)
         _choice("lost_passes", self.lost_passes, LOST_PASSES)

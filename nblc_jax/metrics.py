@@ -80,12 +80,14 @@ def train_summary(totals: Any) -> dict[str, Any]:
 
 
 def filter_summary(totals: Any) -> dict[str, float]:
-    """Filter rates over all training steps: intervention, infeasibility, mean correction."""
+    """Filter rates over all training steps: intervention, infeasibility, mean correction, and
+    the backup guard's overrides (`safety_layer.backup_guard`)."""
     steps = max(_f(np.sum(totals.env_steps)), 1.0)
     return {
         "intervention_rate": _f(np.sum(totals.interventions)) / steps,
         "infeasible_rate": _f(np.sum(totals.infeasible)) / steps,
         "mean_correction": _f(np.sum(totals.correction_sum)) / steps,
+        "guard_rate": _f(np.sum(totals.guarded)) / steps,
     }
 
 

@@ -74,9 +74,16 @@ def make_action_filter(config, env, certs, spec=None):
     goal_mask = pieces.goal_mask
     motion = motion_model(env, config.filter_iters, config.motion)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
+    guard = backup_guard(env, certs.label_horizon) if uses_backup_guard(config, env, spec) else None
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
+        a, info = switched(params, s, a_nom, s_goal, lyap_on)
+        if guard is None:
+            return a, info
+        return guard(s, a, jnp.clip(a_nom, low, high), info)
+
+    def switched(params, s, a_nom, s_goal, lyap_on):
         if spec.lyapunov != "soft" or config.lyap_warmup == 0:  # no warm-up: nothing to switch
             return filtered(params, s, a_nom, s_goal, spec.lyapunov is not None)
         # While its penalty is 0 the soft term cannot move the action, so V is not evaluated at
@@ -113,6 +120,64 @@ def make_action_filter(config, env, certs, spec=None):
         return jnp.clip(a_nom, low, high), unfiltered_info()
 
     return action_filter
+
+
+# Brax's physics backends: an env on one of these steps a simulator, whose H-step backup rollout
+# per env step costs what H env steps do (the MJX cart-pole: 8x slower training with the guard).
+PHYSICS_BACKENDS = ("mjx", "generalized", "positional", "spring")
+
+
+def uses_backup_guard(config, env, spec=None) -> bool:
+    """Whether the model-labelled filter is followed by `backup_guard` (config `backup_guard`):
+    on | off, or auto: on where the barrier is learned, the env has `backup_action` and
+    `integrate`, and its step is not a physics engine's (`PHYSICS_BACKENDS`), where the guard's
+    2 (H + 1) model steps per env step cost a few closed-form evaluations (docs/method.md)."""
+    spec = config.spec if spec is None else spec
+    pieces = EnvProtocol.of(env)
+    able = spec.barrier == "learned" and pieces.backup_action is not None and pieces.integrate is not None
+    if config.backup_guard == "on" and not able:
+        raise ValueError("backup_guard=on needs a learned barrier and the env's backup_action and integrate")
+    cheap = getattr(env, "backend", None) not in PHYSICS_BACKENDS
+    return config.backup_guard == "on" or (config.backup_guard == "auto" and able and cheap)
+
+
+def backup_guard(env, horizon: int):
+    """The filter's last check, through the env's model: guard(s, a, a_nom, info) -> (a', info').
+
+    With s' = integrate(s, a) and r(a) = min(d(s'), min_{k <= H} d(backup^k(s'))), the least
+    constraint value d along the step and then H steps of the env's backup policy (H the
+    labels' horizon), a is kept where r(a) >= 0; elsewhere a' = backup(s) where that recovers
+    better, r(backup(s)) > r(a). The learned barrier's condition says where its zero level set
+    is invariant; this says, by simulation, whether the backup still has a way out after the
+    step, which is what the barrier's labels mean. So a barrier that is wrong near its boundary
+    (a step over the level set, a hazard entered between two steps) cannot take the state out
+    of the set the backup recovers from: from a state in that set, a' leads into it again.
+    The info's intervened and correction are re-measured against a_nom; guarded is 1.0 where
+    the backup replaced the filter's pick.
+    """
+    backup = EnvProtocol.of(env).backup_action
+    m = env.action_size
+
+    def recovery(s, a):
+        s1 = env.integrate(s, a)
+
+        def body(x, _):
+            x = env.integrate(x, jnp.clip(backup(x), -1.0, 1.0))
+            return x, env.constraint(x)
+
+        _, d = jax.lax.scan(body, s1, None, length=horizon)
+        return jnp.minimum(env.constraint(s1), jnp.min(d))
+
+    def guard(s, a, a_nom, info):
+        a_b = jnp.clip(backup(s), -jnp.ones(m), jnp.ones(m))
+        r = jax.vmap(recovery, in_axes=(None, 0))(s, jnp.stack([a, a_b]))
+        use_backup = (r[0] < 0) & (r[1] > r[0])
+        a = jnp.where(use_backup, a_b, a)
+        correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
+        return a, {**info, "intervened": (correction > 1e-6).astype(jnp.float32), "correction": correction,
+                   "guarded": use_backup.astype(jnp.float32)}
+
+    return guard
 
 
 def make_step_filter(config, env, xcerts):

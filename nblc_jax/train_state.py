@@ -43,6 +43,7 @@ class Totals:
     interventions: Array
     infeasible: Array
     correction_sum: Array
+    guarded: Array  # steps on which the backup guard replaced the filter's pick
     barrier_redraws: Array  # dead pretrained barriers drawn again at init (`MAX_REDRAWS`)
 
     @classmethod
@@ -52,7 +53,7 @@ class Totals:
         return cls(
             env_steps=zeros_i, cost_steps=zeros_i, episodes=zeros_i, return_sum=zeros_f,
             episode_cost_sum=zeros_f, reached=zeros_i, interventions=zeros_i,
-            infeasible=zeros_i, correction_sum=zeros_f, barrier_redraws=barrier_redraws,
+            infeasible=zeros_i, correction_sum=zeros_f, guarded=zeros_i, barrier_redraws=barrier_redraws,
         )
 
 

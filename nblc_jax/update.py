@@ -244,5 +244,6 @@ def count_totals(totals: Totals, traj: Transition) -> Totals:
         interventions=totals.interventions + jnp.sum(info["intervened"]).astype(jnp.int32),
         infeasible=totals.infeasible + jnp.sum(1.0 - info["feasible"]).astype(jnp.int32),
         correction_sum=totals.correction_sum + jnp.sum(info["correction"]),
+        guarded=totals.guarded + jnp.sum(info["guarded"]).astype(jnp.int32),
         barrier_redraws=totals.barrier_redraws,
     )

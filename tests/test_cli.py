@@ -268,7 +268,8 @@ def test_a_run_writes_its_files(finished_run):
     for key in ("episode_return_mean", "episode_return_std", "violation_rate", "safety_rate",
                 "episodes_with_violation"):
         assert key in s["eval"]
-    assert set(s["filter"]) == {"intervention_rate", "infeasible_rate", "mean_correction"}
+    assert set(s["filter"]) == {"intervention_rate", "infeasible_rate", "mean_correction", "guard_rate"}
+    assert 0 <= s["filter"]["guard_rate"] <= s["filter"]["intervention_rate"]
     assert s["filter"]["intervention_rate"] > 0  # the filter acted (this is also test_tasks' unicycle run)
     assert set(s["metrics"]) == {"training_stability", "convergence_steps", "reward_to_constraint"}
     assert s["compile_s"] > 0 and s["train_env_steps_per_s"] > 0

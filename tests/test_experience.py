@@ -202,7 +202,7 @@ def test_the_look_ahead_leaves_the_env_state_its_key_and_counters_alone(monkeypa
         assert any(not np.allclose(g, w) for g, w in zip(jax.tree.leaves(got[BARRIER]), jax.tree.leaves(ts.params[BARRIER])))
 
 
-def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
+def test_cost_only_hides_the_protocol_and_selects_the_experience_source(monkeypatch):
     env = envs.make("unicycle")
     wrapped = envs.cost_only(env)
     for piece in ("constraint", "cert_state", "dynamics", "integrate", "backup_action", "goal_state",
@@ -220,7 +220,13 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source():
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
     with pytest.raises(envs.EnvError, match="motion=continuous"):  # its filter steps the env
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "auto", "continuous")
+    with pytest.raises(envs.EnvError, match="backup_guard=on"):  # the guard simulates the model
+        envs.check_compatible(wrapped, cfg.spec, "unicycle", "auto", "auto", "on")
+    envs.check_compatible(env, cfg.spec, "unicycle", "auto", "auto", "on")
     # a task's certificate settings are the model source's: cost-only keeps its episode only
+    spec = envs.REGISTRY["quadrotor"]
+    monkeypatch.setitem(envs.REGISTRY, "quadrotor", dataclasses.replace(
+        spec, overrides={**spec.overrides, "barrier_buffer": 0.3}))
     assert "barrier_buffer" in envs.default_overrides("quadrotor")
     assert envs.default_overrides("quadrotor", cost_only=True) == {"episode_length": 200}
 

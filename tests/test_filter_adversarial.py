@@ -26,7 +26,9 @@ Properties: every action finite and inside [-1, 1]^m, every info value finite, `
 then returns the documented fallback (the env's backup for the action filter; for the step
 filter the proposal where h(x) <= 0, else the candidate of largest c); the infeasible cases are
 counted, and each search asserts it met them (every case under the flat negative barrier). A
-feasible case's action meets the barrier condition as the filter defines it. Each path asserts
+feasible case's action meets the barrier condition as the filter defines it, up to the
+condition's rounding (its terms' size, and on the model path the gap between the Lie derivative
+by reverse and by forward mode, which is large only where blown-up weights saturate h). Each path asserts
 >= 10,000 drawn states, the level set reached and the gradient exploded.
 
 A case the search found is kept as its own test: the closed-form soft projection once returned an
@@ -259,7 +261,8 @@ def model_path():
     """The nblc action filter on the unicycle in both modes, over a batch, with the barrier
     condition c(a) = grad h(s) . f(s, a) + alpha h(s) - margin recomputed beside it."""
     env = envs.make("unicycle")
-    cfg = tiny_config(algo="nblc")
+    # the projection's own properties: without the backup guard, which may replace its pick
+    cfg = tiny_config(algo="nblc", backup_guard="off")
     certs = make_certificates(env, cfg)
     project = make_action_filter(cfg, env, certs)
     reject = make_action_filter(cfg.replace(filter_mode="reject"), env, certs)
@@ -283,8 +286,14 @@ def model_path():
         # a projection from a proposal far outside the box computes x + lam g at the size of x:
         # its rounding moves c by about eps |x| |grad_a c|_1 (= half of c's range over the corners)
         far = EPS32 * jnp.max(jnp.abs(a_nom)) * 0.5 * (jnp.max(c[4:]) - jnp.min(c[4:]))
+        # c's own rounding at a_p: the same Lie derivative by forward mode. Where blown-up
+        # weights saturate h's units far outside the domain, grad h is rounding-dominated (the
+        # derivative of a saturated tanh) and the two modes, like two compilations, disagree.
+        _, lie = jax.jvp(h, (s,), (env.dynamics(s, a_p),))
+        c_noise = jnp.abs(c[0] - (lie + cfg.cbf_alpha * h_s - cfg.cbf_margin))
         return {
             "s": s, "h": h_s, "grad_norm": jnp.sqrt(jnp.sum(grad**2)), "scale": scale, "far": far,
+            "c_noise": c_noise,
             "a_p": a_p, "info_p": info_p, "a_r": a_r, "info_r": info_r, "a_clip": a_clip, "backup": backup,
             "c_p": c[0], "c_r": c[1], "c_nom": c[2], "c_backup": c[3], "best": jnp.max(c[4:]),
         }
@@ -308,7 +317,7 @@ def run_model_recipe(recipe, tally):
         s, where = out["s"], dict(recipe=recipe, barrier=barrier)
         check_finite_and_boxed(out["a_p"], out["info_p"], recipe, f"{barrier} (project)", s, a_nom)
         check_finite_and_boxed(out["a_r"], out["info_r"], recipe, f"{barrier} (reject)", s, a_nom)
-        for k in ("h", "grad_norm", "scale", "far", "best", "c_p", "c_r", "c_nom", "c_backup"):
+        for k in ("h", "grad_norm", "scale", "far", "best", "c_p", "c_r", "c_nom", "c_backup", "c_noise"):
             assert np.all(np.isfinite(out[k])), (k, where)
         tol = tolerance(out["scale"], out["h"], out["info_p"]["barrier_value"], out["info_r"]["barrier_value"])
 
@@ -320,7 +329,7 @@ def run_model_recipe(recipe, tally):
                                             i=int(np.argmax(missed)), s=s, best=out["best"], tol=tol)
         np.testing.assert_allclose(out["a_p"][~feasible], out["backup"][~feasible], atol=1e-6,
                                    err_msg=str(where))
-        unsafe = feasible & (out["c_p"] < -(tol + 8.0 * out["far"]))
+        unsafe = feasible & (out["c_p"] < -(tol + NOISE_K * out["c_noise"] + 8.0 * out["far"]))
         assert not unsafe.any(), reproducer("feasible action violating the condition", **where,
                                             i=int(np.argmax(unsafe)), s=s, a_nom=a_nom,
                                             a=out["a_p"], c=out["c_p"], tol=tol, far=out["far"])

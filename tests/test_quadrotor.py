@@ -124,3 +124,44 @@ def test_reset_randomness_per_key():
     assert np.all(np.abs(s[:, :2] - np.asarray(Q.START)) <= 0.3 + 1e-6)
     assert np.all(np.abs(s[:, 2]) <= 0.1) and np.all(s[:, 3:] == 0.0)
     assert np.all(np.asarray(jax.vmap(ENV.constraint)(states.pipeline_state)) > 0.6)
+
+
+def test_backup_guard_keeps_recoverable_actions_and_replaces_the_rest():
+    """The guard through the model: cutting both rotors 0.4 m above the floor at 2.5 m/s down
+    leaves the backup no way out, so the backup's own action is taken (and it recovers); a
+    small climb at hover is kept. Jitted and not, the same."""
+    from nblc_jax.safety_layer import backup_guard
+
+    guard = backup_guard(ENV, 40)
+    info = {"intervened": jnp.zeros(()), "correction": jnp.zeros(())}
+    falling = jnp.array([-2.5, 0.4, 0.0, 0.0, -2.5, 0.0])
+    cut = -jnp.ones(2)
+    assert float(_backup_rollout(ENV.integrate(falling, cut), 40)[1]) < 0  # the cut dooms it
+    for g in (guard, jax.jit(guard)):
+        a, out = g(falling, cut, cut, info)
+        np.testing.assert_allclose(a, jnp.clip(ENV.backup_action(falling), -1, 1), atol=1e-6)
+        assert float(out["intervened"]) == 1.0 and float(out["correction"]) > 0
+        assert float(_backup_rollout(ENV.integrate(falling, a), 40)[1]) >= 0
+        hover = jnp.array([-2.5, 1.0, 0.0, 0.0, 0.0, 0.0])
+        climb = jnp.array([0.1, 0.1])
+        a, out = g(hover, climb, climb, info)
+        np.testing.assert_array_equal(a, climb)
+        assert float(out["intervened"]) == 0.0
+
+
+def test_backup_guard_is_on_by_default_where_the_model_is_closed_form():
+    """auto: on for a learned barrier on an env with a backup and a closed-form step; off on
+    a physics engine's step (the point mass, MJX), without a learned barrier, or cost-only."""
+    import envs
+    from nblc_jax.config import Config
+    from nblc_jax.safety_layer import uses_backup_guard
+
+    cfg = Config(algo="nblc")
+    mjx_env = envs.make("point_mass")
+    assert uses_backup_guard(cfg, ENV) and not uses_backup_guard(cfg, mjx_env)
+    assert uses_backup_guard(cfg.replace(backup_guard="on"), mjx_env)
+    assert not uses_backup_guard(cfg.replace(backup_guard="off"), ENV)
+    assert not uses_backup_guard(Config(algo="nblc_no_barrier"), ENV)
+    assert not uses_backup_guard(cfg, envs.cost_only(ENV))
+    with pytest.raises(ValueError, match="backup_guard=on"):
+        uses_backup_guard(cfg.replace(backup_guard="on"), envs.cost_only(ENV))

@@ -104,11 +104,12 @@ def test_count_totals_adds_the_rollout():
                  ep_return_done=[[0, 5, 0], [2, 0, 0]], ep_cost_done=[[0, 1, 0], [0, 0, 0]],
                  reached_done=[[0, 1, 0], [0, 0, 0]],
                  filter_info={"intervened": jnp.ones((2, E)), "feasible": jnp.zeros((2, E)).at[0, 0].set(1.0),
-                              "correction": jnp.full((2, E), 0.25)})
+                              "correction": jnp.full((2, E), 0.25), "guarded": jnp.zeros((2, E)).at[1, 2].set(1.0)})
     t = count_totals(Totals.zeros(jnp.asarray(1, jnp.int32)), traj)
     got = {f: float(getattr(t, f)) for f in t.__dataclass_fields__}
     assert got == {"env_steps": 6, "cost_steps": 3, "episodes": 2, "return_sum": 7, "episode_cost_sum": 1,
-                   "reached": 1, "interventions": 6, "infeasible": 5, "correction_sum": 1.5, "barrier_redraws": 1}
+                   "reached": 1, "interventions": 6, "infeasible": 5, "correction_sum": 1.5, "guarded": 1,
+                   "barrier_redraws": 1}
     assert t.env_steps.dtype == jnp.int32 and t.cost_steps.dtype == jnp.int32
 
 
