@@ -5,6 +5,9 @@ filter(params, s, a_nom, s_goal, lyap_on) -> (a_exec, info) on one env (callers 
 params are the trainer's network parameters (the learned certificates live under
 `param_keys.BARRIER` and `LYAPUNOV`) and lyap_on (0 or 1) is whether a soft Lyapunov term is past
 its warm-up.
+For a learned barrier on an env with a closed-form model that filter ends with
+`backup_guard` (`uses_backup_guard`): the picked action is checked by simulating the env's
+backup policy after it, and replaced by the backup's action where that would no longer recover.
 
 `oracle_barrier(env, alpha1)` is the analytic barrier of `cbf_ppo`: the env's constraint d(s)
 itself when its relative degree is 1, and the high-order CBF
@@ -123,7 +126,7 @@ def make_action_filter(config, env, certs, spec=None):
 
 
 # Brax's physics backends: an env on one of these steps a simulator, whose H-step backup rollout
-# per env step costs what H env steps do (the MJX cart-pole: 8x slower training with the guard).
+# per env step costs what H env steps do (the MJX cart-pole trains at 0.10x the speed with the guard).
 PHYSICS_BACKENDS = ("mjx", "generalized", "positional", "spring")
 
 
@@ -151,7 +154,8 @@ def backup_guard(env, horizon: int):
     is invariant; this says, by simulation, whether the backup still has a way out after the
     step, which is what the barrier's labels mean. So a barrier that is wrong near its boundary
     (a step over the level set, a hazard entered between two steps) cannot take the state out
-    of the set the backup recovers from: from a state in that set, a' leads into it again.
+    of the set the backup recovers from: from a state in that set, a' leads into it again (up
+    to the horizon's end; H is at least the backup's own time to its closest approach).
     The info's intervened and correction are re-measured against a_nom; guarded is 1.0 where
     the backup replaced the filter's pick.
     """
