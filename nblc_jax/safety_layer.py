@@ -126,7 +126,7 @@ def make_action_filter(config, env, certs, spec=None):
 
 
 # Brax's physics backends: an env on one of these steps a simulator, whose H-step backup rollout
-# per env step costs what H env steps do (the MJX cart-pole trains at 0.10x the speed with the guard).
+# per env step costs what H env steps do (the MJX cart-pole trains at 0.18x the speed with the guard).
 PHYSICS_BACKENDS = ("mjx", "generalized", "positional", "spring")
 
 
@@ -149,9 +149,10 @@ def backup_guard(env, horizon: int):
 
     With s' = integrate(s, a) and r(a) = min(d(s'), min_{k <= H} d(backup^k(s'))), the least
     constraint value d along the step and then H steps of the env's backup policy (H the
-    labels' horizon), a is kept where r(a) >= 0; elsewhere a' = backup(s) where that recovers
-    better, r(backup(s)) > r(a). The learned barrier's condition says where its zero level set
-    is invariant; this says, by simulation, whether the backup still has a way out after the
+    labels' horizon), a is kept where r(a) >= 0, and a' = backup(s) elsewhere. (Checking the
+    backup's own r as well, to keep a where neither recovers, trained bit-identically on the
+    quadrotor and the unicycle at twice the cost.) The learned barrier's condition says where
+    its zero level set is invariant; this says, by simulation, whether the backup still has a way out after the
     step, which is what the barrier's labels mean. So a barrier that is wrong near its boundary
     (a step over the level set, a hazard entered between two steps) cannot take the state out
     of the set the backup recovers from: from a state in that set, a' leads into it again (up
@@ -174,8 +175,7 @@ def backup_guard(env, horizon: int):
 
     def guard(s, a, a_nom, info):
         a_b = jnp.clip(backup(s), -jnp.ones(m), jnp.ones(m))
-        r = jax.vmap(recovery, in_axes=(None, 0))(s, jnp.stack([a, a_b]))
-        use_backup = (r[0] < 0) & (r[1] > r[0])
+        use_backup = recovery(s, a) < 0
         a = jnp.where(use_backup, a_b, a)
         correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
         return a, {**info, "intervened": (correction > 1e-6).astype(jnp.float32), "correction": correction,
