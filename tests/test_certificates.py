@@ -110,7 +110,7 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     from nblc_jax.safety_layer import make_action_filter
 
     env, c, params = certs
-    config = tiny_config(algo=algo)
+    config = tiny_config(algo=algo, backup_guard="off")  # the projection's switch, unguarded
     filt = jax.jit(make_action_filter(config, env, c))
     goal = jnp.array([2.5, 2.5, 0.0, 0.0])
     V = c.lyapunov(params[LYAPUNOV], goal)
