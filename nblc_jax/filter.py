@@ -388,13 +388,17 @@ def unfiltered_info() -> dict[str, Array]:
     return {k: jnp.zeros(()) for k in INFO_KEYS} | {"feasible": jnp.ones(())}
 
 
+def change_info(a, a_nom) -> dict[str, Array]:
+    """intervened (1.0 where a differs from the clipped proposal a_nom) and correction |a - a_nom|."""
+    correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
+    return {"intervened": (correction > 1e-6).astype(jnp.float32), "correction": correction}
+
+
 def _info(a, a_nom, feasible, margin, barrier_value, lyapunov_slack) -> dict[str, Array]:
     """A filter's info (INFO_KEYS) for the action a it returns in place of the clipped a_nom."""
-    correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
     return {
-        "intervened": (correction > 1e-6).astype(jnp.float32),
+        **change_info(a, a_nom),
         "feasible": jnp.asarray(feasible, jnp.float32),
-        "correction": correction,
         "barrier_margin": margin,
         "barrier_value": barrier_value,
         "lyapunov_slack": lyapunov_slack,

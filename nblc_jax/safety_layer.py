@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from nblc_jax.config import MOTIONS
-from nblc_jax.filter import cbf_project, clf_project, condition_in_action, step_project, unfiltered_info
+from nblc_jax.filter import cbf_project, change_info, clf_project, condition_in_action, step_project, unfiltered_info
 from nblc_jax.param_keys import BARRIER, LYAPUNOV
 from nblc_jax.protocol import EnvProtocol
 
@@ -134,7 +134,7 @@ def uses_backup_guard(config, env, spec=None) -> bool:
     """Whether the model-labelled filter is followed by `backup_guard` (config `backup_guard`):
     on | off, or auto: on where the barrier is learned, the env has `backup_action` and
     `integrate`, and its step is not a physics engine's (`PHYSICS_BACKENDS`), where the guard's
-    2 (H + 1) model steps per env step cost a few closed-form evaluations (docs/method.md)."""
+    H + 1 model steps per env step cost a few closed-form evaluations (docs/method.md)."""
     spec = config.spec if spec is None else spec
     pieces = EnvProtocol.of(env)
     able = spec.barrier == "learned" and pieces.backup_action is not None and pieces.integrate is not None
@@ -177,9 +177,7 @@ def backup_guard(env, horizon: int):
         a_b = jnp.clip(backup(s), -jnp.ones(m), jnp.ones(m))
         use_backup = recovery(s, a) < 0
         a = jnp.where(use_backup, a_b, a)
-        correction = jnp.sqrt(jnp.sum((a - a_nom) ** 2))
-        return a, {**info, "intervened": (correction > 1e-6).astype(jnp.float32), "correction": correction,
-                   "guarded": use_backup.astype(jnp.float32)}
+        return a, {**info, **change_info(a, a_nom), "guarded": use_backup.astype(jnp.float32)}
 
     return guard
 
