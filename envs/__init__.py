@@ -268,8 +268,9 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
     the first, "discrete" for the second; a barrier learned from experience always conditions
     on the env's step, so "continuous" is an error there. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.parts.effective_spec`) and the run says so.
-    `backup_guard` "on" needs a barrier learned from the model and the env's `backup_action`
-    and `integrate` (auto turns the guard on exactly there).
+    `backup_guard` "on" needs a learned barrier and what its guard simulates
+    (`nblc_jax.safety_layer.guard_pieces`: from the model, the env's `backup_action` and
+    `integrate`; from experience, its step alone).
     """
     if spec.needs_cost and not reports_cost(env):
         raise EnvError(
@@ -300,10 +301,12 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
             "conditions on the env's own step (discrete time); leave motion at auto"
         )
     if backup_guard == "on":
-        if source != "model":
-            raise EnvError("backup_guard=on needs a barrier learned from the env's model "
-                           "(an algorithm with a learned barrier, cert_source model or auto)")
-        missing = sorted(set(missing) | set(pieces.missing(["backup_action", "integrate"])))
+        from nblc_jax.safety_layer import guard_pieces
+
+        guarded = guard_pieces(spec, source)
+        if guarded is None:
+            raise EnvError("backup_guard=on needs an algorithm with a learned barrier")
+        missing = sorted(set(missing) | set(pieces.missing(list(guarded))))
     if missing:
         raise EnvError(
             f"env {name} lacks {', '.join(missing)}, which this algorithm needs "

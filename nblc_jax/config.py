@@ -108,12 +108,17 @@ class Config:
     # dynamics at the step's start) | discrete (through the env's own step, integrate); a
     # barrier learned from experience always conditions on env.step (continuous is refused)
     motion: str = "auto"
-    # model-labelled barrier: the action the filter picks is executed only if the env's backup
-    # policy, taken from the state it leads to, keeps the constraint for the labels' horizon;
-    # else the backup's own action (`safety_layer.backup_guard`). auto: on where the barrier is
-    # learned from the model, the env has `backup_action` and `integrate` and its step is not a
-    # physics engine's (MJX: the guard's simulated backup costs H env steps per step); on | off
+    # the guard after a learned barrier's filter, by simulation. Model-labelled barrier: the pick
+    # is executed only if the env's backup policy, taken from the state it leads to, keeps the
+    # constraint for the labels' horizon, else the backup's own action (`safety_layer.backup_guard`).
+    # Experience-labelled: the pick is executed only if it shortens the probes' time to a cost by
+    # no more than its own step, else the probe that lasts longest (`safety_layer.probe_guard`).
+    # auto: on where the barrier is learned, the env has what the guard simulates (model:
+    # `backup_action` and `integrate`; experience: its step) and its step is not a physics
+    # engine's (MJX: the simulated steps cost what env steps do); on | off
     backup_guard: str = "auto"
+    # the experience guard's horizon H: each probe action is held for H steps of the env's step
+    guard_horizon: int = 40
     # ---- certificates
     cert_source: str = "auto"  # auto | model (labels from the env's model) | experience (cost only)
     cert_hidden: tuple[int, ...] = (32, 32)
@@ -198,7 +203,7 @@ class Config:
         for name in (
             "total_env_steps", "num_envs", "unroll_length", "episode_length", "num_evals",
             "num_eval_envs", "final_eval_episodes", "num_minibatches", "num_epochs", "filter_iters",
-            "cert_batch", "cert_transitions", "replay_size", "label_horizon",
+            "cert_batch", "cert_transitions", "replay_size", "label_horizon", "guard_horizon",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")

@@ -50,7 +50,9 @@ hinge keeps it from the degenerate negative constant (which satisfies the condit
 
 Warm-up, honestly: until a state with cost > 0 has been seen, h knows no hazard; the filter then
 passes every proposal (`unsafe_seen`), and the violations of that phase are the price of
-learning from cost alone (docs/method.md measures them).
+learning from cost alone (docs/method.md measures them). With the guard
+(`safety_layer.probe_guard`), whose job is that executed steps meet no cost, the states the
+probes label unsafe count as seen too: otherwise a guard that works would keep h unarmed for good.
 """
 
 from __future__ import annotations
@@ -119,6 +121,25 @@ def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
     if policy is None:
         return out
     return jax.tree.map(lambda c, f: jnp.concatenate([c, f[None]]), out, run(policy))
+
+
+def probe_survival(step, x, probes: Array, horizon: int) -> Array:
+    """T (J,): for each probe action a_j held from state x through `step`, the number of steps
+    before its first cost, at most `horizon` (a probe whose episode ends first, cost-free, counts
+    `horizon`). T_j = 0 where the first step already meets a cost; x is not changed."""
+    def run(a):
+        def body(carry, _):
+            state, alive, over, t = carry
+            state = step(state, a)
+            alive = alive & ~((state_cost(state) > 0) & ~over)
+            t = t + (alive & ~over).astype(jnp.int32)
+            return (state, alive, over | (state.done > 0), t), None
+
+        carry = (x, jnp.ones((), bool), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+        (_, alive, over, t), _ = jax.lax.scan(body, carry, None, length=horizon)
+        return jnp.where(alive & over, horizon, t)
+
+    return jax.vmap(run)(probes)
 
 
 def cost_labels(cost_t: Array, term_t: Array, done_t: Array, horizon: int) -> tuple[Array, Array, Array]:
@@ -267,6 +288,9 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
     net = BarrierNet(config.cert_hidden, "tanh")
     half = config.cert_batch // 2
     n_new = max(1, config.replay_size // 32)
+    from nblc_jax.safety_layer import uses_backup_guard
+
+    arm_on_labels = uses_backup_guard(config, env)
 
     def init(key):
         return net.init(key, jnp.zeros(n))
@@ -378,6 +402,9 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
             frontier, changed = frontier_rows(k_frontier, flat, n_explore, policy)
             any_ = transition_replay_add(any_, frontier, changed)
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
+        if arm_on_labels:  # the guard keeps executed costs away: the probes' unsafe labels arm h
+            seen = seen + jnp.sum(danger_rows["unsafe"] * flat["danger"][danger_idx]) + jnp.sum(
+                any_rows["unsafe"]) + jnp.sum(explored["unsafe"])
         if config.probe_hits:
             hit_rows, hit = probe_hit_rows(k_hits, (danger_hits, any_hits), n_explore, policy)
             danger = transition_replay_add(danger, hit_rows, hit)

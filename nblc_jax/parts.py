@@ -88,7 +88,7 @@ def build_parts(config: Config, env: Env, mesh: Mesh | None = None) -> Parts:
     if experience:
         xcerts = make_experience_certificates(env, config)
         certs, action_filter = None, None
-        step_filter = make_step_filter(config, env, xcerts)
+        step_filter = make_step_filter(config, env, xcerts, spec)
     else:
         xcerts, step_filter = None, None
         certs = make_certificates(env, config) if uses_certs else None

@@ -8,6 +8,9 @@ its warm-up.
 For a learned barrier on an env with a closed-form model that filter ends with
 `backup_guard` (`uses_backup_guard`): the picked action is checked by simulating the env's
 backup policy after it, and replaced by the backup's action where that would no longer recover.
+`make_step_filter` is the filter of a barrier learned from the cost alone, through the env's own
+step; it ends with `probe_guard`, the same check with the labels' probe actions in place of a
+backup policy.
 
 `oracle_barrier(env, alpha1)` is the analytic barrier of `cbf_ppo`: the env's constraint d(s)
 itself when its relative degree is 1, and the high-order CBF
@@ -23,7 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from nblc_jax.config import MOTIONS
-from nblc_jax.filter import cbf_project, change_info, clf_project, condition_in_action, step_project, unfiltered_info
+from nblc_jax.filter import (box_probes, cbf_project, change_info, clf_project, condition_in_action, step_project,
+                             unfiltered_info)
 from nblc_jax.param_keys import BARRIER, LYAPUNOV
 from nblc_jax.protocol import EnvProtocol
 
@@ -128,18 +132,31 @@ def make_action_filter(config, env, certs, spec=None):
 # Brax's physics backends: an env on one of these steps a simulator, whose H-step backup rollout
 # per env step costs what H env steps do (the MJX cart-pole trains at 0.18x the speed with the guard).
 PHYSICS_BACKENDS = ("mjx", "generalized", "positional", "spring")
+GUARD_PIECES = {"model": ("backup_action", "integrate"), "experience": ()}  # what each guard simulates
+
+
+def guard_pieces(spec, source: str | None) -> tuple[str, ...] | None:
+    """The env pieces the guard of a barrier learned from `source` ("model" | "experience")
+    simulates, or None where the algorithm (its `AlgoSpec`) learns no barrier to guard. The one
+    rule that `uses_backup_guard` and `envs.check_compatible` share."""
+    if spec.barrier != "learned" or source is None:
+        return None
+    return GUARD_PIECES[source]
 
 
 def uses_backup_guard(config, env, spec=None) -> bool:
-    """Whether the model-labelled filter is followed by `backup_guard` (config `backup_guard`):
-    on | off, or auto: on where the barrier is learned, the env has `backup_action` and
-    `integrate`, and its step is not a physics engine's (`PHYSICS_BACKENDS`), where the guard's
-    H + 1 model steps per env step cost a few closed-form evaluations (docs/method.md)."""
+    """Whether the learned barrier's filter is followed by its guard (config `backup_guard`):
+    on | off, or auto: on where the barrier is learned, the env has what the guard simulates
+    (`guard_pieces`) and its step is not a physics engine's (`PHYSICS_BACKENDS`), where the
+    guard's simulated steps cost a few closed-form evaluations each (docs/method.md)."""
+    from nblc_jax.experience import cert_source
+
     spec = config.spec if spec is None else spec
-    pieces = EnvProtocol.of(env)
-    able = spec.barrier == "learned" and pieces.backup_action is not None and pieces.integrate is not None
+    needs = guard_pieces(spec, cert_source(config, env) if spec.barrier == "learned" else None)
+    able = needs is not None and not EnvProtocol.of(env).missing(list(needs))
     if config.backup_guard == "on" and not able:
-        raise ValueError("backup_guard=on needs a learned barrier and the env's backup_action and integrate")
+        raise ValueError("backup_guard=on needs a learned barrier (and, learned from the model, "
+                         "the env's backup_action and integrate)")
     cheap = getattr(env, "backend", None) not in PHYSICS_BACKENDS
     return config.backup_guard == "on" or (config.backup_guard == "auto" and able and cheap)
 
@@ -182,7 +199,43 @@ def backup_guard(env, horizon: int):
     return guard
 
 
-def make_step_filter(config, env, xcerts):
+def probe_guard(env, horizon: int):
+    """The experience-labelled filter's last check, through the env's own step alone:
+    guard(x, x_next, a, a_nom, info) -> (a', info', x_next'), x an env State, a the filter's
+    pick and x_next = env.step(x, a).
+
+    With T_j(y) the steps that probe a_j (`filter.box_probes`, the labels' probes) held from
+    state y lasts before its first cost, at most H (`experience.probe_survival`), and
+    E(y) = max_j T_j(y) (E = -1 where y itself has a cost), a is kept where
+    E(x_next) >= E(x) - 1: the pick shortens the time to a cost no constant action avoids by
+    no more than the step it takes. Elsewhere a' is the probe of largest T_j(x) (the nearest
+    to a_nom among ties), for which E(env.step(x, a')) >= E(x) - 1 holds by construction; so
+    along the executed steps E falls by at most 1 a step, and from a state whose probes last H
+    steps a cost is at least H steps away, whatever the barrier says. The barrier learned from
+    the cost knows only what its data showed; this asks the simulator, as the labels do. Both
+    states' probes run in one vmap (2 J H env steps). The info's intervened and correction
+    are re-measured against a_nom; guarded is 1.0 where the probe replaced the pick.
+    """
+    from nblc_jax.experience import probe_survival, state_cost
+
+    m = env.action_size
+    probes = box_probes(-jnp.ones(m), jnp.ones(m))
+
+    def guard(x, x_next, a, a_nom, info):
+        both = jax.tree.map(lambda u, v: jnp.stack([u, v]), x, x_next)
+        T = jax.vmap(lambda y: probe_survival(env.step, y, probes, horizon))(both)
+        e_x = jnp.max(T[0])
+        e_next = jnp.where(state_cost(x_next) > 0, -1, jnp.max(T[1]))
+        use = e_next < e_x - 1
+        j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
+        a = jnp.where(use, probes[j], a)
+        x_next = jax.tree.map(lambda b, n: jnp.where(use, b, n), env.step(x, probes[j]), x_next)
+        return a, {**info, **change_info(a, a_nom), "guarded": use.astype(jnp.float32)}, x_next
+
+    return guard
+
+
+def make_step_filter(config, env, xcerts, spec=None):
     """The filter of the experience-labelled barrier (`nblc_jax.experience`), on one env:
 
     filter(barrier_params, buffers, x, a_nom) -> (a_exec, info), x the env's own State;
@@ -196,10 +249,13 @@ def make_step_filter(config, env, xcerts):
     `config.lost_passes` lets the proposal pass there: where no candidate keeps the condition
     too ("infeasible", the default), or wherever h(x) <= 0 ("outside": the filter acts only
     inside {h > 0}, the set it certifies). The policy (which also learns from the cost) then
-    acts, not a candidate chosen by the gradient of a barrier that is wrong there.
+    acts, not a candidate chosen by the gradient of a barrier that is wrong there. Where
+    `uses_backup_guard`, the result passes `probe_guard` last (before the barrier is armed too:
+    the guard asks the simulator, not the barrier).
     """
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
+    guard = probe_guard(env, config.guard_horizon) if uses_backup_guard(config, env, spec) else None
 
     def step_filter(barrier_params, bufs, x, a_nom, with_next=False):
         h_o = xcerts.barrier(barrier_params, bufs.stats)
@@ -220,8 +276,11 @@ def make_step_filter(config, env, xcerts):
                     "correction": jnp.where(lost, 0.0, info["correction"])}
         info = {k: jnp.where(armed, v, unfiltered_info()[k]) for k, v in info.items()}
         a = jnp.where(passes, a_nom, a)
+        x_next = jax.tree.map(lambda p, n: jnp.where(passes, n, p), x_pick, x_nom)
+        if guard is not None:
+            a, info, x_next = guard(x, x_next, a, a_nom, info)
         if not with_next:
             return a, info
-        return a, info, jax.tree.map(lambda p, n: jnp.where(passes, n, p), x_pick, x_nom)
+        return a, info, x_next
 
     return step_filter

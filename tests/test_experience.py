@@ -16,13 +16,13 @@ from conftest import tiny_config
 import envs
 from nblc_jax.certificates import BarrierNet
 from nblc_jax.experience import (
-    FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts,
+    FAR, cert_source, cost_labels, make_experience_certificates, probe_rollouts, probe_survival,
     transition_replay_add, transition_replay_init,
 )
 from nblc_jax import update
 from nblc_jax.filter import step_project
 from nblc_jax.optimisers import split_params, step_certs
-from nblc_jax.safety_layer import make_step_filter
+from nblc_jax.safety_layer import make_step_filter, probe_guard
 from nblc_jax.trainer import effective_spec, make_train, make_trainer
 from nblc_jax.param_keys import BARRIER
 from test_import_path import Slider
@@ -58,6 +58,77 @@ def test_masked_replay_add_writes_the_masked_rows_in_order_and_wraps():
     rep = transition_replay_add(rep, rows([4, 5, 6]), jnp.array([1, 1, 1]))
     assert int(rep.size) == 4 and int(rep.ptr) == 1
     np.testing.assert_array_equal(rep.obs[:, 0], [6, 3, 4, 5])
+
+
+class Unstable:
+    """x' = 1.1 x + 0.1 a, cost where |x| > 1 (the system of the feedback-probe test, as an env)."""
+
+    action_size = 1
+
+    def step(self, state, a):
+        x = 1.1 * state.obs + 0.1 * a
+        return state.replace(obs=x, info={"cost": (jnp.abs(x[0]) > 1).astype(jnp.float32)})
+
+    def state(self, x):
+        x = jnp.atleast_1d(jnp.asarray(x, jnp.float32))
+        return State(None, x, jnp.zeros(()), jnp.zeros(()), {}, {"cost": (jnp.abs(x[0]) > 1).astype(jnp.float32)})
+
+
+def _survival(x: float, a: float, horizon: int) -> int:
+    x, a = np.float32(x), np.float32(a)  # the env's float32 steps
+    for t in range(horizon):
+        x = np.float32(1.1) * x + np.float32(0.1) * a
+        if abs(x) > 1:
+            return t
+    return horizon
+
+
+def test_probe_survival_and_the_probe_guard_keep_the_time_to_a_cost():
+    """probe_survival counts each held probe's cost-free steps (a reference loop); the guard
+    keeps a pick whose next state leaves the best probe's time to a cost E no shorter than
+    E(x) - 1, replaces any other by the longest-lasting probe (the nearest the proposal among
+    ties), and so E(x_next) >= E(x) - 1 after it wherever E(x) >= 1. Jitted and not, the same."""
+    env, H = Unstable(), 12
+    probes = jnp.array([[-1.0], [1.0], [0.0]])  # box_probes of [-1, 1]: the corners, the centre
+    for x in (0.5, -0.9, 0.95, 0.0):
+        got = probe_survival(env.step, env.state(x), probes, H)
+        np.testing.assert_array_equal(got, [_survival(x, a, H) for a in (-1.0, 1.0, 0.0)])
+    np.testing.assert_array_equal(jax.jit(lambda x: probe_survival(env.step, x, probes, H))(env.state(0.5)),
+                                  probe_survival(env.step, env.state(0.5), probes, H))
+
+    guard = probe_guard(env, H)
+    info = {"intervened": jnp.zeros(()), "correction": jnp.zeros(())}
+
+    def one(x, a):
+        s = env.state(x)
+        return guard(s, env.step(s, a), a, a, info)
+
+    xs = np.linspace(-1.02, 1.02, 35)  # none on the boundary |x| = 1
+    picks = np.linspace(-1.0, 1.0, 9)
+    X, A = (v.ravel().astype(np.float32) for v in np.meshgrid(xs, picks))
+    for run in (jax.jit(jax.vmap(one)), None):
+        if run is None:  # un-jitted on a few cases
+            idx = np.arange(0, X.size, 37)
+            outs = [one(X[i], jnp.array([A[i]])) for i in idx]
+            a_out = np.array([float(o[0][0]) for o in outs]); g = np.array([float(o[1]["guarded"]) for o in outs])
+            x_next = np.array([float(o[2].obs[0]) for o in outs]); Xs, As = X[idx], A[idx]
+        else:
+            a_out, out, nxt = run(jnp.asarray(X), jnp.asarray(A)[:, None])
+            a_out, g, x_next, Xs, As = np.asarray(a_out)[:, 0], np.asarray(out["guarded"]), np.asarray(nxt.obs)[:, 0], X, A
+        for x, a, a2, used, xn in zip(Xs, As, a_out, g, x_next):
+            e = lambda y: -1 if abs(y) > 1 else max(_survival(y, p, H) for p in (-1.0, 1.0, 0.0))  # noqa: E731
+            e_x, e_pick = e(x), e(np.float32(1.1) * x + np.float32(0.1) * a)
+            assert bool(used) == (e_pick < e_x - 1), (x, a)
+            np.testing.assert_allclose(xn, 1.1 * x + 0.1 * a2, atol=1e-6)  # the state of the action taken
+            if used:
+                best = max(_survival(x, p, H) for p in (-1.0, 1.0, 0.0))
+                assert _survival(x, a2, H) == best and a2 in (-1.0, 1.0, 0.0)
+            else:
+                assert a2 == np.float32(a)
+            if e_x >= 1:
+                assert e(xn) >= e_x - 1
+        if run is not None:
+            assert 0 < g.mean() < 1  # both kinds of case occur
 
 
 def test_the_feedback_probe_certifies_what_no_constant_action_can():
@@ -220,9 +291,8 @@ def test_cost_only_hides_the_protocol_and_selects_the_experience_source(monkeypa
     envs.check_compatible(wrapped, cfg.spec, "unicycle")
     with pytest.raises(envs.EnvError, match="motion=continuous"):  # its filter steps the env
         envs.check_compatible(wrapped, cfg.spec, "unicycle", "auto", "continuous")
-    with pytest.raises(envs.EnvError, match="backup_guard=on"):  # the guard simulates the model
-        envs.check_compatible(wrapped, cfg.spec, "unicycle", "auto", "auto", "on")
-    envs.check_compatible(env, cfg.spec, "unicycle", "auto", "auto", "on")
+    for e in (wrapped, env):  # the guard simulates the step (cost-only) or the model's backup
+        envs.check_compatible(e, cfg.spec, "unicycle", "auto", "auto", "on")
     # a task's certificate settings are the model source's: cost-only keeps its episode only
     spec = envs.REGISTRY["quadrotor"]
     monkeypatch.setitem(envs.REGISTRY, "quadrotor", dataclasses.replace(
@@ -242,7 +312,7 @@ def test_nblc_learns_its_barrier_from_the_cost_of_an_env_with_nothing_else():
     cost = {}
     for algo in ("ppo", "nblc"):
         cfg = tiny_config(algo=algo, episode_length=32, num_envs=64, total_env_steps=64 * 16 * 40,
-                          num_evals=2)
+                          num_evals=2, backup_guard="off")  # the barrier's own learning
         ts, m = jax.jit(make_train(cfg, env))(jax.random.PRNGKey(1))
         for leaf in jax.tree.leaves((m, ts.params)):
             assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
@@ -262,7 +332,7 @@ def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lag
     executed (the candidate of largest c when none is certified); below `arm_accuracy` the filter
     passes everything. A barrier learned from experience turns the cost's Lagrangian on."""
     env = envs.cost_only(envs.make("unicycle"))
-    cfg = tiny_config(algo="nblc")
+    cfg = tiny_config(algo="nblc", backup_guard="off")  # the barrier's filter alone
     spec = effective_spec(cfg, env)
     assert spec.lagrangian and spec.lyapunov is None
     assert not effective_spec(cfg.replace(lagrangian="off"), env).lagrangian
@@ -325,7 +395,7 @@ def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
         "a_exec": jnp.where(refused[:, None], -1.0, a_nom), "cost": jnp.zeros(E),
         "safe": jnp.zeros(E), "danger": jnp.zeros(E),
     }
-    base = tiny_config(algo="nblc", replay_size=512)  # 16 rows a refresh, 4 explored
+    base = tiny_config(algo="nblc", replay_size=512, backup_guard="off")  # 16 rows a refresh, 4 explored
     out = {}
     for on in (False, True):
         xc = make_experience_certificates(env, base.replace(probe_hits=on, frontier_probe=on))

@@ -382,7 +382,7 @@ def step_path():
     batch, with c(a) = h(step(x, a)) - (1 - lam) h(x) - margin at the box probes beside it."""
     env = envs.cost_only(envs.make("unicycle"))
     inner = env.unwrapped
-    cfg = tiny_config(algo="nblc")
+    cfg = tiny_config(algo="nblc", backup_guard="off")  # the barrier's filter; its guard: test_experience
     xc = make_experience_certificates(env, cfg)
     filt = make_step_filter(cfg, env, xc)
     low, high = -jnp.ones(2), jnp.ones(2)

@@ -150,8 +150,10 @@ def test_backup_guard_keeps_recoverable_actions_and_replaces_the_rest():
 
 
 def test_backup_guard_is_on_by_default_where_the_model_is_closed_form():
-    """auto: on for a learned barrier on an env with a backup and a closed-form step; off on
-    a physics engine's step (the point mass, MJX), without a learned barrier, or cost-only."""
+    """auto: on for a learned barrier on an env with a closed-form step and what the guard
+    simulates (the model's backup; cost-only, the step itself); off on a physics engine's step
+    (the point mass, MJX) and without a learned barrier, where on is an error. Built either way,
+    the cost-only barrier counts its probes' unsafe labels as seen only under the guard."""
     import envs
     from nblc_jax.config import Config
     from nblc_jax.safety_layer import uses_backup_guard
@@ -162,6 +164,8 @@ def test_backup_guard_is_on_by_default_where_the_model_is_closed_form():
     assert uses_backup_guard(cfg.replace(backup_guard="on"), mjx_env)
     assert not uses_backup_guard(cfg.replace(backup_guard="off"), ENV)
     assert not uses_backup_guard(Config(algo="nblc_no_barrier"), ENV)
-    assert not uses_backup_guard(cfg, envs.cost_only(ENV))
+    assert uses_backup_guard(cfg, envs.cost_only(ENV)) and not uses_backup_guard(cfg, envs.cost_only(mjx_env))
     with pytest.raises(ValueError, match="backup_guard=on"):
-        uses_backup_guard(cfg.replace(backup_guard="on"), envs.cost_only(ENV))
+        uses_backup_guard(Config(algo="nblc_no_barrier", backup_guard="on"), ENV)
+    with pytest.raises(envs.EnvError, match="backup_guard=on"):  # the same rule, one place
+        envs.check_compatible(ENV, Config(algo="nblc_no_barrier").spec, "quadrotor", "auto", "auto", "on")
