@@ -34,6 +34,7 @@ from nblc_jax.config import Config
 from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
+from nblc_jax.safety_layer import uses_backup_guard
 from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import compiler_options, jit
@@ -85,6 +86,13 @@ class Run:
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
             self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {self.label_horizon} steps")
         spec = effective_spec(config, env)  # the components this env gets
+        self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
+        if self.cert_source is not None and uses_backup_guard(config, env, spec):
+            self.guard = "backup" if self.cert_source == "model" else "probes"
+            what = (f"the env's backup policy simulated for {self.label_horizon} steps"
+                    if self.guard == "backup" else
+                    f"the labels' probes held for {config.guard_horizon} steps through the env's step")
+            self._log(f"guard: after the filter, {what} (backup_guard={config.backup_guard})")
         if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"
                    else f"env {meta['env']} has no goal (goal_state)")
@@ -449,7 +457,7 @@ class Run:
             "env": self.meta["env"],
             "algo": self.config.algo,
             "cert_source": self.cert_source,
-            **({"label_horizon": self.label_horizon} if self.cert_source is not None else {}),
+            **({"label_horizon": self.label_horizon, "guard": self.guard} if self.cert_source is not None else {}),
             "lagrangian": bool(self.lagrangian),
             "cost_only": bool(self.meta.get("cost_only", False)),
             "seeds": self.seeds,

@@ -54,6 +54,9 @@ def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, caps
     assert summary["cert_source"] == "experience" and summary["cost_only"] is True
     assert summary["lagrangian"] is True and summary["label_horizon"] == 10  # the default's H
     assert "labels over 10 steps" in printed
+    # a closed-form step (no physics backend): the probe guard follows the filter, and says so
+    assert summary["guard"] == "probes" and "probes held for 40 steps" in printed
+    assert summary["filter"]["guard_rate"] >= 0
     assert json.loads((out / "run.json").read_text())["cost_only"] is True
     from experiments.evaluate import main as evaluate  # restores the experience buffers too
 
