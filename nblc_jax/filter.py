@@ -378,7 +378,8 @@ def _lyapunov_condition(V, dynamics, s, s_goal, c, goal_mask, step=None, dt=None
 
 # The filters' info, scalars per state. The trainer keeps ROLLOUT_KEYS of every step
 # (`rollout.Action.filter_info`): what the totals count, and the margin at the executed action.
-# guarded: 1.0 where `safety_layer.backup_guard` replaced the filter's pick (0 from the filters here)
+# guarded: 1.0 where a guard (`safety_layer.backup_guard`, `probe_guard`) replaced the filter's pick
+# (0 from the filters here)
 ROLLOUT_KEYS = ("intervened", "feasible", "correction", "barrier_margin", "guarded")
 INFO_KEYS = ROLLOUT_KEYS + ("barrier_value", "lyapunov_slack")
 

@@ -81,7 +81,7 @@ def train_summary(totals: Any) -> dict[str, Any]:
 
 def filter_summary(totals: Any) -> dict[str, float]:
     """Filter rates over all training steps: intervention, infeasibility, mean correction, and
-    the backup guard's overrides (`safety_layer.backup_guard`)."""
+    the guard's overrides (`safety_layer.backup_guard` or `probe_guard`)."""
     steps = max(_f(np.sum(totals.env_steps)), 1.0)
     return {
         "intervention_rate": _f(np.sum(totals.interventions)) / steps,

@@ -43,7 +43,7 @@ class Totals:
     interventions: Array
     infeasible: Array
     correction_sum: Array
-    guarded: Array  # steps on which the backup guard replaced the filter's pick
+    guarded: Array  # steps on which a guard (backup or probes) replaced the filter's pick
     barrier_redraws: Array  # dead pretrained barriers drawn again at init (`MAX_REDRAWS`)
 
     @classmethod
