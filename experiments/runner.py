@@ -34,7 +34,6 @@ from nblc_jax.config import Config
 from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
-from nblc_jax.safety_layer import uses_backup_guard
 from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import compiler_options, jit
@@ -87,7 +86,7 @@ class Run:
             self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {self.label_horizon} steps")
         spec = effective_spec(config, env)  # the components this env gets
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
-        if self.cert_source is not None and uses_backup_guard(config, env, spec):
+        if self.cert_source is not None and self.trainer.parts.guarded:
             self.guard = "backup" if self.cert_source == "model" else "probes"
             what = (f"the env's backup policy simulated for {self.label_horizon} steps"
                     if self.guard == "backup" else

@@ -272,10 +272,12 @@ def discrete_rate(env, config) -> float:
     return min(1.0, config.cbf_alpha * dt)
 
 
-def make_experience_certificates(env, config) -> ExperienceCertificates:
+def make_experience_certificates(env, config, guarded=None) -> ExperienceCertificates:
     """Builds the experience-labelled barrier for `env` (module docstring).
 
     The env needs only the Brax members and a cost; `cert_state` is used where it exists.
+    `guarded` (default: `safety_layer.uses_backup_guard`) says whether the probe guard follows
+    the filter, in which case the probes' unsafe labels arm the barrier too.
     """
     observe = EnvProtocol.of(env).cert_state or (lambda state: state.obs)
     reset_shape = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
@@ -288,9 +290,11 @@ def make_experience_certificates(env, config) -> ExperienceCertificates:
     net = BarrierNet(config.cert_hidden, "tanh")
     half = config.cert_batch // 2
     n_new = max(1, config.replay_size // 32)
-    from nblc_jax.safety_layer import uses_backup_guard
+    if guarded is None:
+        from nblc_jax.safety_layer import uses_backup_guard
 
-    arm_on_labels = uses_backup_guard(config, env)
+        guarded = uses_backup_guard(config, env)
+    arm_on_labels = guarded
 
     def init(key):
         return net.init(key, jnp.zeros(n))

@@ -22,7 +22,7 @@ from nblc_jax.networks import GaussianPolicy, ValueNet
 from nblc_jax.normalizer import RunningStats, normalize
 from nblc_jax.optimisers import Optimisers, make_optimisers
 from nblc_jax.protocol import EnvProtocol, observation_size, reports_goal
-from nblc_jax.safety_layer import make_action_filter, make_step_filter
+from nblc_jax.safety_layer import make_action_filter, make_step_filter, uses_backup_guard
 from nblc_jax.sharding import env_constraint
 
 
@@ -63,6 +63,7 @@ class Parts:
     value_net: ValueNet
     uses_certs: bool  # a barrier or a Lyapunov function is learned
     experience: bool  # the barrier is learned from the cost alone, enforced through env.step
+    guarded: bool  # the learned barrier's filter is followed by its guard (`uses_backup_guard`)
     certs: Certificates | None
     xcerts: ExperienceCertificates | None
     action_filter: Callable | None  # (params, s, a_nom, s_goal, lyap_on) -> (a_exec, info)
@@ -85,14 +86,15 @@ def build_parts(config: Config, env: Env, mesh: Mesh | None = None) -> Parts:
     value_net = ValueNet(config.value_hidden, config.activation)
     uses_certs = spec.learns_barrier or spec.learns_lyapunov
     experience = spec.learns_barrier and cert_source(config, env) == "experience"
+    guarded = spec.has_filter and uses_backup_guard(config, env, spec)  # decided once, here
     if experience:
-        xcerts = make_experience_certificates(env, config)
+        xcerts = make_experience_certificates(env, config, guarded)
         certs, action_filter = None, None
-        step_filter = make_step_filter(config, env, xcerts, spec)
+        step_filter = make_step_filter(config, env, xcerts, spec, guarded)
     else:
         xcerts, step_filter = None, None
         certs = make_certificates(env, config) if uses_certs else None
-        action_filter = make_action_filter(config, env, certs, spec)
+        action_filter = make_action_filter(config, env, certs, spec, guarded)
 
     def norm(stats, obs):
         return normalize(stats, obs, config.obs_clip, config.normalize_observations)
@@ -116,7 +118,7 @@ def build_parts(config: Config, env: Env, mesh: Mesh | None = None) -> Parts:
     return Parts(
         config=config, spec=spec, env=env, pieces=EnvProtocol.of(env), obs_size=obs_size,
         track_goal=reports_goal(env), shard=env_constraint(mesh), policy_net=policy_net,
-        value_net=value_net, uses_certs=uses_certs, experience=experience, certs=certs,
+        value_net=value_net, uses_certs=uses_certs, experience=experience, guarded=guarded, certs=certs,
         xcerts=xcerts, action_filter=action_filter, step_filter=step_filter, ppo_loss=ppo_loss,
         joint_loss=joint_loss, normalize_obs=norm, opts=make_optimisers(config),
         warmup_iters=int(config.lyap_warmup * config.num_iterations),

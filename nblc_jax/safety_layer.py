@@ -71,7 +71,7 @@ def motion_model(env, iters: int = 1, kind: str = "auto") -> dict:
     return {"dynamics": None, "step": env.integrate, "dt": env.dt, "iters": max(iters, DISCRETE_ITERS)}
 
 
-def make_action_filter(config, env, certs, spec=None):
+def make_action_filter(config, env, certs, spec=None, guarded=None):
     spec = config.spec if spec is None else spec
     if not spec.has_filter:
         return None
@@ -81,7 +81,9 @@ def make_action_filter(config, env, certs, spec=None):
     goal_mask = pieces.goal_mask
     motion = motion_model(env, config.filter_iters, config.motion)
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
-    guard = backup_guard(env, certs.label_horizon) if uses_backup_guard(config, env, spec) else None
+    if guarded is None:
+        guarded = uses_backup_guard(config, env, spec)
+    guard = backup_guard(env, certs.label_horizon) if guarded else None
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
@@ -235,7 +237,7 @@ def probe_guard(env, horizon: int):
     return guard
 
 
-def make_step_filter(config, env, xcerts, spec=None):
+def make_step_filter(config, env, xcerts, spec=None, guarded=None):
     """The filter of the experience-labelled barrier (`nblc_jax.experience`), on one env:
 
     filter(barrier_params, buffers, x, a_nom) -> (a_exec, info), x the env's own State;
@@ -255,7 +257,9 @@ def make_step_filter(config, env, xcerts, spec=None):
     """
     m = env.action_size
     low, high = -jnp.ones(m), jnp.ones(m)
-    guard = probe_guard(env, config.guard_horizon) if uses_backup_guard(config, env, spec) else None
+    if guarded is None:
+        guarded = uses_backup_guard(config, env, spec)
+    guard = probe_guard(env, config.guard_horizon) if guarded else None
 
     def step_filter(barrier_params, bufs, x, a_nom, with_next=False):
         h_o = xcerts.barrier(barrier_params, bufs.stats)
