@@ -90,7 +90,8 @@ class Run:
             self.guard = "backup" if self.cert_source == "model" else "probes"
             what = (f"the env's backup policy simulated for {self.label_horizon} steps"
                     if self.guard == "backup" else
-                    f"the labels' probes held for {config.guard_horizon} steps through the env's step")
+                    f"the labels' probes held for {config.guard_horizon} steps through the env's step"
+                    + (", the proposal checked first" if config.proposal_first else ""))
             self._log(f"guard: after the filter, {what} (backup_guard={config.backup_guard})")
         if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"

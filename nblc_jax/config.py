@@ -117,6 +117,10 @@ class Config:
     # `backup_action` and `integrate`; experience: its step) and its step is not a physics
     # engine's (MJX: the simulated steps cost what env steps do); on | off
     backup_guard: str = "auto"
+    # the probe guard checks the policy's proposal first and executes it wherever it passes,
+    # the barrier filter's pick only where it does not, the longest-lasting probe where neither
+    # does (false: the pick is checked alone, the form before 2026-12-24's twenty-first session)
+    proposal_first: bool = True
     # the experience guard's horizon H: each probe action is held for H steps of the env's step
     guard_horizon: int = 40
     # ---- certificates

@@ -203,8 +203,8 @@ def backup_guard(env, horizon: int):
 
 def probe_guard(env, horizon: int):
     """The experience-labelled filter's last check, through the env's own step alone:
-    guard(x, x_next, a, a_nom, info) -> (a', info', x_next'), x an env State, a the filter's
-    pick and x_next = env.step(x, a).
+    guard(x, x_next, a, a_nom, info, x_nom=None) -> (a', info', x_next'), x an env State, a
+    the filter's pick, x_next = env.step(x, a) and x_nom = env.step(x, a_nom).
 
     With T_j(y) the steps that probe a_j (`filter.box_probes`, the labels' probes) held from
     state y lasts before its first cost, at most H (`experience.probe_survival`), and
@@ -215,7 +215,12 @@ def probe_guard(env, horizon: int):
     along the executed steps E falls by at most 1 a step, and from a state whose probes last H
     steps a cost is at least H steps away, whatever the barrier says. The barrier learned from
     the cost knows only what its data showed; this asks the simulator, as the labels do. Both
-    states' probes run in one vmap (2 J H env steps). The info's intervened and correction
+    states' probes run in one vmap (2 J H env steps). With x_nom (config `proposal_first`, the
+    default) the proposal is checked first, by the same rule, in the same vmap (3 J H steps):
+    where E(x_nom) >= E(x) - 1 the proposal itself is executed and the barrier's correction
+    dropped, else the pick where it passes, else the probe. The learned barrier then supplies
+    the correction only where the simulator finds the proposal unsafe, and cannot wall the
+    policy in where the probes show a way through. The info's intervened and correction
     are re-measured against a_nom; guarded is 1.0 where the probe replaced the pick.
     """
     from nblc_jax.experience import probe_survival, state_cost
@@ -223,11 +228,20 @@ def probe_guard(env, horizon: int):
     m = env.action_size
     probes = box_probes(-jnp.ones(m), jnp.ones(m))
 
-    def guard(x, x_next, a, a_nom, info):
-        both = jax.tree.map(lambda u, v: jnp.stack([u, v]), x, x_next)
-        T = jax.vmap(lambda y: probe_survival(env.step, y, probes, horizon))(both)
+    def guard(x, x_next, a, a_nom, info, x_nom=None):
+        states = (x, x_next) if x_nom is None else (x, x_next, x_nom)
+        stacked = jax.tree.map(lambda *u: jnp.stack(u), *states)
+        T = jax.vmap(lambda y: probe_survival(env.step, y, probes, horizon))(stacked)
+        e = lambda i, y: jnp.where(state_cost(y) > 0, -1, jnp.max(T[i]))  # noqa: E731
         e_x = jnp.max(T[0])
-        e_next = jnp.where(state_cost(x_next) > 0, -1, jnp.max(T[1]))
+        if x_nom is not None:  # the proposal first: kept wherever it passes the check itself
+            nom_ok = e(2, x_nom) >= e_x - 1
+            a = jnp.where(nom_ok, a_nom, a)
+            x_next = jax.tree.map(lambda u, v: jnp.where(nom_ok, u, v), x_nom, x_next)
+            info = {**info, **change_info(a, a_nom)}
+            e_next = jnp.where(nom_ok, e(2, x_nom), e(1, x_next))
+        else:
+            e_next = e(1, x_next)
         use = e_next < e_x - 1
         j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
         a = jnp.where(use, probes[j], a)
@@ -282,7 +296,7 @@ def make_step_filter(config, env, xcerts, spec=None, guarded=None):
         a = jnp.where(passes, a_nom, a)
         x_next = jax.tree.map(lambda p, n: jnp.where(passes, n, p), x_pick, x_nom)
         if guard is not None:
-            a, info, x_next = guard(x, x_next, a, a_nom, info)
+            a, info, x_next = guard(x, x_next, a, a_nom, info, x_nom if config.proposal_first else None)
         if not with_next:
             return a, info
         return a, info, x_next

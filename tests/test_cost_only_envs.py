@@ -63,3 +63,23 @@ def test_the_cli_trains_an_env_cost_only_says_so_and_evaluates_it(tmp_path, caps
     assert evaluate([str(out), "--episodes=4"]) == 0
     printed = capsys.readouterr().out
     assert '"episodes": 4' in printed and '"selected_env_steps"' in printed
+
+
+def test_the_outside_example_env_needs_nothing_but_its_cost():
+    """envs.outside:DriftCar, by import path: no protocol piece but the cost, so nblc learns its
+    barrier from experience and the probe guard follows (a closed-form step); the cost marks the
+    wall across the straight line and the corridor's edges, and its step is differentiable."""
+    from nblc_jax.safety_layer import uses_backup_guard
+
+    env = envs.make("envs.outside:DriftCar")
+    cfg = tiny_config(algo="nblc")
+    assert envs.has_cost(env) and cert_source(cfg, env) == "experience"
+    assert uses_backup_guard(cfg, env)
+    envs.check_compatible(env, cfg.spec, "envs.outside:DriftCar")
+    from envs.outside import drift_car_cost
+
+    points = jnp.array([[0.0, 0.0], [0.0, 0.99], [0.0, 1.01], [-1.0, 2.01], [0.3, 0.0], [1.0, -2.5]])
+    np.testing.assert_array_equal(jax.vmap(drift_car_cost)(points), [1, 1, 0, 1, 0, 1])
+    x = env.reset(jax.random.PRNGKey(0))
+    grad = jax.jacfwd(lambda a: env.step(x, a).pipeline_state)(jnp.array([0.2, -0.3]))
+    np.testing.assert_allclose(grad[2:], 0.05 * 3.0 * np.eye(2), rtol=1e-6)  # dv'/da = DT ACCEL

@@ -130,6 +130,38 @@ def test_probe_survival_and_the_probe_guard_keep_the_time_to_a_cost():
         if run is not None:
             assert 0 < g.mean() < 1  # both kinds of case occur
 
+    # With the proposal's next state given (`proposal_first`): the proposal where it passes
+    # the check, else the pick where it does, else the longest-lasting probe.
+    def first(x, a_nom, pick):
+        s = env.state(x)
+        return guard(s, env.step(s, pick), pick, a_nom, info, env.step(s, a_nom))
+
+    P = np.roll(A, 5)  # a barrier's pick unlike the proposal
+    for run in (jax.jit(jax.vmap(first)), first):
+        idx = np.arange(X.size) if run is not first else np.arange(0, X.size, 41)
+        if run is first:
+            outs = [first(X[i], jnp.array([A[i]]), jnp.array([P[i]])) for i in idx]
+            a_out = np.array([float(o[0][0]) for o in outs])
+            x_next = np.array([float(o[2].obs[0]) for o in outs])
+        else:
+            a_out, _, nxt = run(jnp.asarray(X), jnp.asarray(A)[:, None], jnp.asarray(P)[:, None])
+            a_out, x_next = np.asarray(a_out)[:, 0], np.asarray(nxt.obs)[:, 0]
+        kinds = set()
+        for x, a, pick, a2, xn in zip(X[idx], A[idx], P[idx], a_out, x_next):
+            e = lambda y: -1 if abs(y) > 1 else max(_survival(y, q, H) for q in (-1.0, 1.0, 0.0))  # noqa: E731
+            ok = lambda u: e(np.float32(1.1) * x + np.float32(0.1) * u) >= e(x) - 1  # noqa: E731
+            want = a if ok(a) else pick if ok(pick) else None
+            if want is None:
+                kinds.add("probe")
+                best = max(_survival(x, q, H) for q in (-1.0, 1.0, 0.0))
+                assert _survival(x, a2, H) == best and a2 in (-1.0, 1.0, 0.0)
+            else:
+                kinds.add("proposal" if want == a else "pick")
+                assert a2 == np.float32(want), (x, a, pick)
+            np.testing.assert_allclose(xn, 1.1 * x + 0.1 * a2, atol=1e-6)
+        if run is not first:
+            assert kinds == {"proposal", "pick", "probe"}
+
 
 def test_the_feedback_probe_certifies_what_no_constant_action_can():
     """An unstable scalar system x' = x + 0.1 (x + a), cost when |x| > 1: from x = 0.5 every
