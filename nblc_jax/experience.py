@@ -294,7 +294,6 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
         from nblc_jax.safety_layer import uses_backup_guard
 
         guarded = uses_backup_guard(config, env)
-    arm_on_labels = guarded
 
     def init(key):
         return net.init(key, jnp.zeros(n))
@@ -406,7 +405,7 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
             frontier, changed = frontier_rows(k_frontier, flat, n_explore, policy)
             any_ = transition_replay_add(any_, frontier, changed)
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
-        if arm_on_labels:  # the guard keeps executed costs away: the probes' unsafe labels arm h
+        if guarded:  # the guard keeps executed costs away: the probes' unsafe labels arm h
             seen = seen + jnp.sum(danger_rows["unsafe"] * flat["danger"][danger_idx]) + jnp.sum(
                 any_rows["unsafe"]) + jnp.sum(explored["unsafe"])
         if config.probe_hits:
