@@ -91,6 +91,7 @@ class ProbeOutcome(NamedTuple):
     escapes: Array  # (J,) 1 where the probe meets no cost before the horizon or its episode ends
     ends: Any  # the J end states (a pytree)
     hits: Any  # the J states at which each probe first met a cost (a pytree; where escapes = 0)
+    survival: Array  # (J,) int32 steps before each probe's first cost; horizon where it escapes
 
 
 def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
@@ -99,23 +100,27 @@ def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
     `policy` (one env state -> action), one more probe that acts by it at every step: a feedback
     probe, which can hold an unstable system (no constant action balances a pole) and follows the
     path the policy means to take. J = len(probes) (+ 1 with a policy); x is not changed.
+    A probe escapes where it meets no cost before the horizon or before its episode ends (a
+    probe whose episode ends first, cost-free, counts `horizon` steps of survival).
     `hits` is None unless `track_hits`, which costs a select over the whole state per step.
     """
     def run(action):
         def body(carry, _):
-            state, hit, over, hit_state = carry
+            state, hit, over, t, hit_state = carry
             state = step(state, action(state))
             new_hit = (state_cost(state) > 0) & ~over & ~hit
             if track_hits:
                 hit_state = jax.tree.map(lambda a, b: jnp.where(new_hit, a, b), state, hit_state)
+            t = t + (~(hit | new_hit) & ~over).astype(jnp.int32)
             over = over | (state.done > 0)
-            return (state, hit | new_hit, over, hit_state), None
+            return (state, hit | new_hit, over, t, hit_state), None
 
         first = step(x, action(x))
         hit0 = state_cost(first) > 0
-        carry = (first, hit0, first.done > 0, first if track_hits else None)
-        (end, hit, _, hits), _ = jax.lax.scan(body, carry, None, length=horizon - 1)
-        return ProbeOutcome(observe(first), 1.0 - hit.astype(jnp.float32), end, hits)
+        carry = (first, hit0, first.done > 0, (~hit0).astype(jnp.int32), first if track_hits else None)
+        (end, hit, _, t, hits), _ = jax.lax.scan(body, carry, None, length=horizon - 1)
+        return ProbeOutcome(observe(first), 1.0 - hit.astype(jnp.float32), end, hits,
+                            jnp.where(hit, t, horizon))
 
     out = jax.vmap(lambda a: run(lambda _: a))(probes)
     if policy is None:
@@ -126,20 +131,9 @@ def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
 def probe_survival(step, x, probes: Array, horizon: int) -> Array:
     """T (J,): for each probe action a_j held from state x through `step`, the number of steps
     before its first cost, at most `horizon` (a probe whose episode ends first, cost-free, counts
-    `horizon`). T_j = 0 where the first step already meets a cost; x is not changed."""
-    def run(a):
-        def body(carry, _):
-            state, alive, over, t = carry
-            state = step(state, a)
-            alive = alive & ~((state_cost(state) > 0) & ~over)
-            t = t + (alive & ~over).astype(jnp.int32)
-            return (state, alive, over | (state.done > 0), t), None
-
-        carry = (x, jnp.ones((), bool), jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-        (_, alive, over, t), _ = jax.lax.scan(body, carry, None, length=horizon)
-        return jnp.where(alive & over, horizon, t)
-
-    return jax.vmap(run)(probes)
+    `horizon`). T_j = 0 where the first step already meets a cost; x is not changed. The
+    `survival` of `probe_rollouts` (the labels' probes), whose other outputs go unused here."""
+    return probe_rollouts(step, lambda state: state.obs, x, probes, horizon).survival
 
 
 def cost_labels(cost_t: Array, term_t: Array, done_t: Array, horizon: int) -> tuple[Array, Array, Array]:
@@ -382,7 +376,8 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
 
         def rows(idx):
             x = jax.tree.map(lambda v: v[idx], flat["env_state"])
-            probe_obs, escapes_j, ends, hits = jax.vmap(lambda x: lookahead(x, policy))(x)
+            out = jax.vmap(lambda x: lookahead(x, policy))(x)
+            probe_obs, escapes_j, ends, hits = out.first_obs, out.escapes, out.ends, out.hits
             escapes = jnp.max(escapes_j, axis=-1)
             safe = jnp.maximum(flat["safe"][idx], escapes)
             return {

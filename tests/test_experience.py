@@ -175,8 +175,10 @@ def test_the_feedback_probe_certifies_what_no_constant_action_can():
     probes = jnp.array([[-1.0], [0.0], [1.0]])
     policy = lambda state: jnp.clip(-2.0 * state.obs, -1.0, 1.0)  # noqa: E731
     run = jax.jit(lambda x: probe_rollouts(step, lambda s: s.obs, x, probes, 20, policy, track_hits=True))
-    first, escapes, ends, hits = run(x0)
+    first, escapes, ends, hits, survival = run(x0)
     np.testing.assert_array_equal(escapes, [0, 0, 0, 1])
+    np.testing.assert_array_equal(survival[3], 20)
+    np.testing.assert_array_equal(survival[:3], probe_survival(step, x0, probes, 20))
     np.testing.assert_allclose(first[:, 0], [0.45, 0.55, 0.65, 0.45], rtol=1e-6)
     assert float(ends.obs[3, 0]) == pytest.approx(0.5 * 0.9**20, rel=1e-4)
     assert float(x0.obs[0]) == 0.5
