@@ -458,6 +458,8 @@ class Run:
             "algo": self.config.algo,
             "cert_source": self.cert_source,
             **({"label_horizon": self.label_horizon, "guard": self.guard} if self.cert_source is not None else {}),
+            **({"correction_penalty": self.trainer.parts.correction_penalty}
+               if self.config.spec.has_filter else {}),
             "lagrangian": bool(self.lagrangian),
             "cost_only": bool(self.meta.get("cost_only", False)),
             "seeds": self.seeds,

@@ -30,6 +30,10 @@ SHUFFLES = ("sort", "feistel")
 # fields that were bools and are now string choices: a bool is read as (False, True) -> these
 _WERE_BOOLS = {"keep_best_violation_free": ("off", "on"), "lost_passes": ("off", "infeasible")}
 LOST_PASSES = ("off", "infeasible", "outside")
+# the auto correction penalty where the barrier is learned from the cost (0 where it is learned
+# from the model): a filter learned from visits is uncertain, and the penalty keeps the policy
+# from leaning on it
+EXPERIENCE_CORRECTION_PENALTY = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +106,10 @@ class Config:
     lyap_c: float = 0.1  # decrease rate in  grad V . f + c |s - s_goal|^2 <= delta
     lyap_slack_penalty: float = 0.1  # p in |a - a_nom|^2 + p delta^2 (delta in action units)
     lyap_warmup: float = 0.3  # fraction of training before a soft Lyapunov term enters the filter
-    correction_penalty: float = 0.01  # reward -= coef * |a_exec - a_nom|^2
+    # reward -= coef * |a_exec - a_nom|^2 (docs/method.md, section 2); -1: auto, 0 where the
+    # barrier is learned from the env's model and EXPERIENCE_CORRECTION_PENALTY where it is
+    # learned from the cost (`Parts.correction_penalty`)
+    correction_penalty: float = -1.0
     filter_iters: int = 1  # linearise-and-project rounds (1 is exact for control-affine f)
     # how the barrier and Lyapunov conditions see the motion: auto | continuous (the env's
     # dynamics at the step's start) | discrete (through the env's own step, integrate); a
@@ -219,13 +226,15 @@ class Config:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be > 0")
         for name in (
             "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
-            "lyap_slack_penalty", "correction_penalty", "lambda_b", "lambda_l", "cbf_margin",
+            "lyap_slack_penalty", "lambda_b", "lambda_l", "cbf_margin",
             "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
             "cert_epochs", "cert_extra_steps", "cert_warm_start",
             "barrier_buffer", "barrier_safe_margin",
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 0")
+        if self.correction_penalty < 0 and self.correction_penalty != -1:
+            raise ConfigError(f"correction_penalty={self.correction_penalty}: must be >= 0, or -1 (auto)")
         for name in ("gamma", "gae_lambda", "lyap_warmup", "lr_end_fraction", "arm_accuracy"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be in [0, 1]")

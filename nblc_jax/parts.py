@@ -16,7 +16,7 @@ from jax.sharding import Mesh
 from nblc_jax import losses
 from nblc_jax.algos import AlgoSpec
 from nblc_jax.certificates import Certificates, make_certificates
-from nblc_jax.config import Config
+from nblc_jax.config import EXPERIENCE_CORRECTION_PENALTY, Config
 from nblc_jax.experience import ExperienceCertificates, cert_source, make_experience_certificates
 from nblc_jax.networks import GaussianPolicy, ValueNet
 from nblc_jax.normalizer import RunningStats, normalize
@@ -73,6 +73,20 @@ class Parts:
     normalize_obs: Callable[[RunningStats, Any], Any]  # (stats, obs (..., o)) -> obs normalised
     opts: Optimisers
     warmup_iters: int  # iterations before a soft Lyapunov term is on
+    correction_penalty: float  # kappa in r - kappa |a_exec - a_nom|^2 (`correction_penalty`)
+
+
+def correction_penalty(config: Config, experience: bool) -> float:
+    """kappa of the trained reward r - kappa |a_exec - a_nom|^2: `config.correction_penalty`,
+    or where it is -1 (auto) 0 for a barrier learned from the model and
+    `EXPERIENCE_CORRECTION_PENALTY` for one learned from the cost. The model-labelled filter
+    certifies from the model, and a penalty on its corrections only teaches the policy to keep
+    away from the hazards, which on the point mass and the unicycle left seeds short of the
+    goal; the experience-labelled filter is as good as the states the policy visited, and the
+    penalty keeps the policy from relying on it (docs/method.md, section 2)."""
+    if config.correction_penalty >= 0:
+        return float(config.correction_penalty)
+    return EXPERIENCE_CORRECTION_PENALTY if experience else 0.0
 
 
 def build_parts(config: Config, env: Env, mesh: Mesh | None = None) -> Parts:
@@ -122,4 +136,5 @@ def build_parts(config: Config, env: Env, mesh: Mesh | None = None) -> Parts:
         xcerts=xcerts, action_filter=action_filter, step_filter=step_filter, ppo_loss=ppo_loss,
         joint_loss=joint_loss, normalize_obs=norm, opts=make_optimisers(config),
         warmup_iters=int(config.lyap_warmup * config.num_iterations),
+        correction_penalty=correction_penalty(config, experience),
     )

@@ -217,7 +217,7 @@ def collect(parts: Parts, ts: TrainState, key: Array) -> tuple[EnvCarry, Transit
         st = env_step(parts, ts, carry.state, k_step)
         new, tr = advance(carry, st, observe(parts, st.next_state), fresh,
                           episode_length=config.episode_length,
-                          correction_penalty=config.correction_penalty, keep_env_state=parts.experience)
+                          correction_penalty=parts.correction_penalty, keep_env_state=parts.experience)
         return parts.shard(new, E), parts.shard(tr, E)
 
     return jax.lax.scan(rollout_step, ts.env, jax.random.split(k_steps, config.unroll_length))

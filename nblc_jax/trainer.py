@@ -26,8 +26,9 @@ Every `iters_per_eval` iterations (`run_chunk`) an evaluation (`rollout.evaluate
 
 The PPO ratio is computed on the policy's own proposal a_raw: the filter is treated as part of
 the environment, so pi(a_raw | s) is the probability of the action actually sampled and the
-ratio is exact; a penalty correction_penalty * |a_exec - a_nom|^2 in the reward teaches the policy
-to propose actions the filter need not change.
+ratio is exact; where the barrier is learned from the cost, a penalty kappa |a_exec - a_nom|^2 in
+the reward teaches the policy to propose actions the filter need not change
+(`parts.correction_penalty`).
 """
 
 from __future__ import annotations

@@ -92,6 +92,8 @@ def _out_of_range(name, kind):
     if kind in (int, float):
         if name == "init_log_std":
             return 100.0
+        if name == "correction_penalty":  # -1 is its auto
+            return -0.5
         return kind(-1)
     if kind is bool:
         return None
@@ -127,3 +129,18 @@ def _accepts(name, value):
         return True
     except ConfigError:
         return False
+
+
+def test_the_auto_correction_penalty_follows_the_barrier_source():
+    """-1 (the default): 0 for a barrier learned from the model, the experience value for one
+    learned from the cost; any value >= 0 is used as given; other negatives are refused."""
+    from nblc_jax.config import EXPERIENCE_CORRECTION_PENALTY
+    from nblc_jax.parts import correction_penalty
+
+    assert Config().correction_penalty == -1
+    assert correction_penalty(Config(), experience=False) == 0.0
+    assert correction_penalty(Config(), experience=True) == EXPERIENCE_CORRECTION_PENALTY > 0
+    assert correction_penalty(Config(correction_penalty=0.2), experience=False) == 0.2
+    assert correction_penalty(Config(correction_penalty=0.0), experience=True) == 0.0
+    with pytest.raises(ConfigError, match="correction_penalty=-0.5: must be >= 0, or -1"):
+        Config(correction_penalty=-0.5)
