@@ -235,10 +235,11 @@ def probe_guard(env, horizon: int):
         e = lambda i, y: jnp.where(state_cost(y) > 0, -1, jnp.max(T[i]))  # noqa: E731
         e_x, e_next = jnp.max(T[0]), e(1, x_next)
         if x_nom is not None:  # the proposal first: kept wherever it passes the check itself
-            nom_ok = e(2, x_nom) >= e_x - 1
+            e_nom = e(2, x_nom)
+            nom_ok = e_nom >= e_x - 1
             a = jnp.where(nom_ok, a_nom, a)
             x_next = jax.tree.map(lambda u, v: jnp.where(nom_ok, u, v), x_nom, x_next)
-            e_next = jnp.where(nom_ok, e(2, x_nom), e_next)
+            e_next = jnp.where(nom_ok, e_nom, e_next)
         use = e_next < e_x - 1
         j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
         a = jnp.where(use, probes[j], a)
