@@ -6,13 +6,18 @@ per step, atomically: orbax writes to a temporary directory and renames it when 
 interrupted save never leaves a half-written checkpoint behind.
 
 Orbax refuses arrays of size zero (MJX data has some, e.g. `act` of a model without actuator
-state), so the state is saved as the list of its non-empty leaves; restoring rebuilds the tree
-from a state of the same structure, whose empty leaves carry no data anyway.
+state), so the state is saved as its non-empty leaves; restoring rebuilds the tree from a state
+of the same structure, whose empty leaves carry no data anyway.
 
-Under several processes (jax.distributed) every process calls save and restore with its part of
-the global arrays: orbax writes each process's shards (state/ocdbt.process_<i>) and the
-metadata from process 0, and restores each process's shards onto its devices; the directory
-must be one that every process sees (one machine, or a shared file system).
+In one process the leaves are packed, one flat array per dtype, with their shapes and dtypes
+(the layout) beside them: orbax's cost is per array, and a training state has about 200 of
+them (one save of the unicycle's 2.3 MB state: 0.38 s per leaf, 0.04 s packed, on the 2-core
+CPU). A restore compares the layout with the state it restores into before it reads an array.
+Under several processes (jax.distributed) no process holds whole arrays, so each leaf is saved
+as it is: every process calls save and restore with its part of the global arrays, orbax
+writes each process's shards (state/ocdbt.process_<i>) and the metadata from process 0, and
+restores each process's shards onto its devices; the directory must be one that every process
+sees (one machine, or a shared file system). Restore reads either form.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import warnings
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -91,6 +97,37 @@ def _non_empty(tree: Any) -> list:
     return [x for x in jax.tree.leaves(tree) if _size(x) > 0]
 
 
+def _packable(leaves: list) -> bool:
+    """Whether this process holds every leaf whole (one process: the leaves can be packed)."""
+    return jax.process_count() == 1 and all(getattr(x, "is_fully_addressable", True) for x in leaves)
+
+
+def _layout(leaves: list) -> list:
+    """[[shape, dtype name], ...] of the leaves, as JSON."""
+    return [[list(np.shape(x)), jax.numpy.dtype(x.dtype).name] for x in leaves]
+
+
+def pack(leaves: list) -> dict[str, np.ndarray]:
+    """The leaves on the host, ravelled and concatenated in order, one (N_d,) array per dtype d."""
+    host = jax.device_get(leaves)
+    groups: dict[str, list] = {}
+    for x in host:
+        groups.setdefault(np.asarray(x).dtype.name, []).append(np.ravel(x))
+    return {name: np.concatenate(parts) for name, parts in groups.items()}
+
+
+def unpack(packed: dict[str, Any], layout: list) -> list:
+    """The leaves of `layout` (`_layout`) from `pack`'s arrays: the inverse of `pack`."""
+    offsets = dict.fromkeys(packed, 0)
+    leaves = []
+    for shape, name in layout:
+        n = int(np.prod(shape, dtype=np.int64))
+        flat = np.asarray(packed[name])
+        leaves.append(flat[offsets[name]:offsets[name] + n].reshape(shape))
+        offsets[name] += n
+    return leaves
+
+
 class Checkpointer:
     """Keeps the newest `max_to_keep` checkpoints of a run under `directory`."""
 
@@ -101,7 +138,11 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, extra: dict[str, Any] | None = None) -> None:
         """Writes `state` (a pytree of arrays) and a JSON-able `extra` dict as checkpoint `step`."""
-        args = {"state": ocp.args.StandardSave(_non_empty(state))}
+        leaves = _non_empty(state)
+        if _packable(leaves):
+            args = {"state": ocp.args.StandardSave(pack(leaves)), "layout": ocp.args.JsonSave(_layout(leaves))}
+        else:
+            args = {"state": ocp.args.StandardSave(leaves)}
         if extra is not None:
             args["extra"] = ocp.args.JsonSave(extra)
         with _HeldStderr() as held:
@@ -121,23 +162,41 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _non_empty(like))
+        wanted = _non_empty(like)
+        packed = os.path.isdir(os.path.join(self.directory, str(step), "layout"))
         try:
+            if packed:
+                layout = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+                if layout != _layout(wanted):
+                    raise CheckpointMismatch(self._mismatch(step, "its arrays differ in number or shape"))
+                sizes: dict[str, int] = {}
+                for shape, name in layout:
+                    sizes[name] = sizes.get(name, 0) + int(np.prod(shape, dtype=np.int64))
+                abstract = {name: np.zeros(n, jax.numpy.dtype(name)) for name, n in sizes.items()}
+            else:
+                abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, wanted)
             restored = self._manager.restore(
                 step,
                 args=ocp.args.Composite(
                     state=ocp.args.StandardRestore(abstract), extra=ocp.args.JsonRestore()
                 ),
             )
-            fits = len(restored["state"]) == len(abstract) and all(
-                x.shape == a.shape and x.dtype == a.dtype for x, a in zip(restored["state"], abstract)
+            if packed:  # back on the devices the state lives on
+                arrays = [jax.device_put(x, getattr(w, "sharding", None))
+                          for x, w in zip(unpack(restored["state"], layout), wanted)]
+            else:
+                arrays = restored["state"]
+            fits = len(arrays) == len(wanted) and all(
+                x.shape == w.shape and x.dtype == w.dtype for x, w in zip(arrays, wanted)
             )
+        except CheckpointMismatch:
+            raise
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds; the user needs one line
             raise CheckpointMismatch(self._mismatch(step, str(e).splitlines()[0][:120] if str(e) else type(e).__name__)) from None
         if not fits:
             raise CheckpointMismatch(self._mismatch(step, "its arrays differ in number or shape"))
         leaves, treedef = jax.tree.flatten(like)
-        full = iter(restored["state"])
+        full = iter(arrays)
         leaves = [x if _size(x) == 0 else next(full) for x in leaves]
         return jax.tree.unflatten(treedef, leaves), dict(restored["extra"] or {})
 
@@ -152,10 +211,12 @@ class Checkpointer:
 def load_arrays(directory: str, step: int) -> list:
     """The non-empty leaves of checkpoint `step` under `directory` (a run's checkpoints/), as
     numpy arrays in the order of the state's leaves: for comparing runs, whatever devices or
-    processes wrote them."""
-    import numpy as np
-
+    processes wrote them (packed or not)."""
     path = os.path.join(os.path.abspath(directory), str(step), "state")
     reader = ocp.PyTreeCheckpointer()
     tree = reader.metadata(path).item_metadata.tree
-    return reader.restore(path, restore_args=jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree))
+    arrays = reader.restore(path, restore_args=jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree))
+    layout = os.path.join(os.path.dirname(path), "layout")
+    if os.path.isdir(layout):
+        return unpack(arrays, ocp.Checkpointer(ocp.JsonCheckpointHandler()).restore(layout))
+    return arrays

@@ -1,5 +1,6 @@
 """Checkpoints round-trip a training-state-like pytree, zero-size arrays (as in MJX data) included."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -7,20 +8,32 @@ import pytest
 from nblc_jax.checkpoint import Checkpointer
 
 
-def test_round_trip_with_zero_size_leaves(tmp_path):
+@pytest.mark.parametrize("packed", [True, False], ids=["packed", "per-leaf"])
+def test_round_trip_with_zero_size_leaves(tmp_path, monkeypatch, packed):
+    """Both forms (one array per dtype in one process; per leaf under several processes) round-trip,
+    with mixed dtypes, and `load_arrays` reads the same leaves back."""
+    from nblc_jax import checkpoint
+
+    if not packed:
+        monkeypatch.setattr(checkpoint, "_packable", lambda leaves: False)
     state = {"w": jnp.arange(6.0).reshape(2, 3), "act": jnp.zeros((4, 0)), "n": jnp.int32(7),
-             "nested": (jnp.ones(3), jnp.zeros((0,), jnp.int32))}
+             "nested": (jnp.ones(3), jnp.zeros((0,), jnp.int32)), "k": jnp.array([3, 4], jnp.uint32),
+             "b": jnp.array([True, False, True]), "v": -jnp.arange(4.0)}
     ckpt = Checkpointer(str(tmp_path / "ckpt"))
     ckpt.save(3, state, {"eval_index": 3})
-    like = {"w": jnp.zeros((2, 3)), "act": jnp.zeros((4, 0)), "n": jnp.int32(0),
-            "nested": (jnp.zeros(3), jnp.zeros((0,), jnp.int32))}
+    like = jax.tree.map(jnp.zeros_like, state)
     restored, extra = ckpt.restore(like)
     ckpt.close()
+    assert (tmp_path / "ckpt" / "3" / "layout").is_dir() == packed
     assert extra == {"eval_index": 3}
-    np.testing.assert_array_equal(restored["w"], state["w"])
-    np.testing.assert_array_equal(restored["nested"][0], state["nested"][0])
-    assert int(restored["n"]) == 7
-    assert restored["act"].shape == (4, 0) and restored["nested"][1].shape == (0,)
+    for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(state)):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    read = checkpoint.load_arrays(str(tmp_path / "ckpt"), 3)
+    want = [x for x in jax.tree.leaves(state) if x.size > 0]
+    assert len(read) == len(want)
+    for got, w in zip(read, want):
+        np.testing.assert_array_equal(got, w)
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's aborted reads
