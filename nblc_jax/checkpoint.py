@@ -11,8 +11,8 @@ of the same structure, whose empty leaves carry no data anyway.
 
 In one process the leaves are packed, one flat array per dtype, with their shapes and dtypes
 (the layout) beside them: orbax's cost is per array, and a training state has about 200 of
-them (one save of the unicycle's 2.3 MB state: 0.38 s per leaf, 0.04 s packed, on the 2-core
-CPU). A restore compares the layout with the state it restores into before it reads an array.
+them (one save of the unicycle's state, 188 leaves and 2.3 MB: 0.38 s leaf by leaf, 0.06 s
+packed, under cProfile on the 2-core CPU). A restore compares the layout with the state it restores into before it reads an array.
 Under several processes (jax.distributed) no process holds whole arrays, so each leaf is saved
 as it is: every process calls save and restore with its part of the global arrays, orbax
 writes each process's shards (state/ocdbt.process_<i>) and the metadata from process 0, and
@@ -116,6 +116,14 @@ def pack(leaves: list) -> dict[str, np.ndarray]:
     return {name: np.concatenate(parts) for name, parts in groups.items()}
 
 
+def _packed_like(layout: list) -> dict[str, np.ndarray]:
+    """Zero arrays of the shapes and dtypes `pack` gives for the leaves of `layout`."""
+    sizes: dict[str, int] = {}
+    for shape, name in layout:
+        sizes[name] = sizes.get(name, 0) + int(np.prod(shape, dtype=np.int64))
+    return {name: np.zeros(n, jax.numpy.dtype(name)) for name, n in sizes.items()}
+
+
 def unpack(packed: dict[str, Any], layout: list) -> list:
     """The leaves of `layout` (`_layout`) from `pack`'s arrays: the inverse of `pack`."""
     offsets = dict.fromkeys(packed, 0)
@@ -169,10 +177,7 @@ class Checkpointer:
                 layout = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
                 if layout != _layout(wanted):
                     raise CheckpointMismatch(self._mismatch(step, "its arrays differ in number or shape"))
-                sizes: dict[str, int] = {}
-                for shape, name in layout:
-                    sizes[name] = sizes.get(name, 0) + int(np.prod(shape, dtype=np.int64))
-                abstract = {name: np.zeros(n, jax.numpy.dtype(name)) for name, n in sizes.items()}
+                abstract = _packed_like(layout)
             else:
                 abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, wanted)
             restored = self._manager.restore(
