@@ -111,8 +111,8 @@ def pack(leaves: list) -> dict[str, np.ndarray]:
     """The leaves on the host, ravelled and concatenated in order, one (N_d,) array per dtype d."""
     host = jax.device_get(leaves)
     groups: dict[str, list] = {}
-    for x in host:
-        groups.setdefault(np.asarray(x).dtype.name, []).append(np.ravel(x))
+    for x, (_, name) in zip(host, _layout(host)):
+        groups.setdefault(name, []).append(np.ravel(x))
     return {name: np.concatenate(parts) for name, parts in groups.items()}
 
 
