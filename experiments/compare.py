@@ -166,7 +166,7 @@ def figures(out: str, runs: dict[str, str], ablations: bool) -> list[str]:
 
 
 def build_parser():
-    from experiments.run import Parser, add_cache_flags
+    from experiments.run import Parser, add_autotune_flag, add_cache_flags
 
     p = Parser(prog="python -m experiments.compare", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="unicycle")
@@ -181,11 +181,12 @@ def build_parser():
     p.add_argument("--out", default=None)
     p.add_argument("--quiet", action="store_true")
     add_cache_flags(p)
+    add_autotune_flag(p)
     return p
 
 
 def main(argv=None) -> int:
-    from experiments.run import UsageError, check_counts, parse_set, set_up_cache, writable_dir
+    from experiments.run import UsageError, autotune_level, check_counts, parse_set, set_up_cache, writable_dir
 
     try:  # the flags first, before jax is imported
         args = build_parser().parse_args(argv)
@@ -193,6 +194,7 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    level = autotune_level(args)  # before anything starts a backend
     import envs
     from nblc_jax.algos import ALGOS
     from nblc_jax.config import Config, ConfigError
@@ -230,7 +232,8 @@ def main(argv=None) -> int:
     for algo, cfg in configs.items():
         run_dir = os.path.join(out, algo)
         meta = {"env": args.env, "env_kwargs": {}, "seeds": args.seeds, "seed": args.seed,
-                "out": run_dir, "checkpoint_every": cfg.num_evals, "cost_only": args.cost_only}
+                "out": run_dir, "checkpoint_every": cfg.num_evals, "cost_only": args.cost_only,
+                "xla_gpu_autotune_level": level}
         print(f"== {algo}", flush=True)
         resume = os.path.exists(os.path.join(run_dir, "summary.json"))
         if resume:

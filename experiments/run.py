@@ -89,7 +89,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --distributed: a process silent for S s is declared dead and the others stop "
                         "with an error (default JAX's, 100)")
     add_cache_flags(p)
+    add_autotune_flag(p)
     return p
+
+
+def add_autotune_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--gpu-autotune", action="store_true",
+                   help="let XLA's GPU autotuner pick kernels per machine: about 15%% faster training on a GPU, "
+                        "but a seed's curves then differ between runs and machines (default: off, "
+                        "nblc_jax.xla_options.pin_gpu_autotuner)")
+
+
+def autotune_level(args) -> str:
+    """XLA's GPU autotune level for this process, set before any backend starts: off ("0") unless
+    --gpu-autotune, or $XLA_FLAGS sets a level of its own, which is kept."""
+    from nblc_jax.xla_options import pin_gpu_autotuner
+
+    if args.gpu_autotune:
+        return next((f.split("=", 1)[1] for f in os.environ.get("XLA_FLAGS", "").split()
+                     if f.lstrip("-").startswith("xla_gpu_autotune_level=")), "xla default")
+    return pin_gpu_autotuner()
 
 
 def add_cache_flags(p: argparse.ArgumentParser) -> None:
@@ -236,6 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_counts(args, RUN_COUNTS)
     except UsageError as e:
         return _usage_error(e)
+    level = autotune_level(args)  # before anything starts a backend
     from nblc_jax.multihost import DistributedError, initialize
 
     try:
@@ -251,6 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         set_up_cache(args)
     except (UsageError, ConfigError, envs.EnvError) as e:  # every process meets the same error
         return _usage_error(e, show=not args.distributed or _is_main())
+    meta["xla_gpu_autotune_level"] = level  # this process's: a resumed run records its own
     from experiments.runner import Run
 
     return Run(env, config, meta, quiet=args.quiet).execute(resume=bool(args.resume))

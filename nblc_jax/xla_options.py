@@ -1,5 +1,6 @@
 """XLA compiler options for this project's programs: `jit(f)` = `jax.jit(f, compiler_options=compiler_options())`;
-and JAX's persistent compilation cache (`use_compilation_cache`), which the CLI turns on.
+JAX's persistent compilation cache (`use_compilation_cache`), which the CLI turns on; and the GPU
+autotuner, which the CLI turns off for reproducible runs (`pin_gpu_autotuner`).
 
 On CPU, jaxlib 0.10 hands every reduction to a YNNPACK kernel of its own, a sum over two actions
 included: about 100 us for (1280, 16, 2) floats, where XLA's own loop fuses it with its
@@ -71,3 +72,31 @@ def use_compilation_cache(path: str | None) -> None:
     if path is not None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         warnings.filterwarnings("ignore", message="Error writing persistent compilation cache entry")
+
+
+AUTOTUNE_OPTION = "xla_gpu_autotune_level"
+
+
+def pin_gpu_autotuner(environ=None) -> str:
+    """Turns XLA's GPU autotuner off for the programs of this process, by appending
+    `--xla_gpu_autotune_level=0` to $XLA_FLAGS in `environ` (default os.environ), unless $XLA_FLAGS
+    already sets that level; returns the level in force: "0", the user's value, or "xla default".
+
+    Why: at its default level XLA times candidate kernels (matrix products, fusion tilings) on
+    the card at hand and keeps the fastest, so timing noise picks different kernels in two
+    processes, on two machines, or in two runs of one command on one machine, and with them
+    a different float rounding: the same seed's learning curve differs from run to run. At
+    level 0 it compiles the same kernels everywhere: the default unicycle command gave the same
+    curves, to the last digit, on an H100 and on an H200 (docs/performance.md), where at the
+    default level three runs gave three sets of curves. The price is the heuristics' kernels:
+    about 17% more training time at the default sizes. XLA reads $XLA_FLAGS when JAX starts
+    its first backend, so this must run before that (the CLI calls it before anything touches a
+    device); on a CPU the option does nothing.
+    """
+    environ = os.environ if environ is None else environ
+    flags = environ.get("XLA_FLAGS", "")
+    for flag in flags.split():
+        if flag.lstrip("-").startswith(AUTOTUNE_OPTION + "="):
+            return flag.split("=", 1)[1]
+    environ["XLA_FLAGS"] = f"{flags} --{AUTOTUNE_OPTION}=0".strip()
+    return "0"

@@ -65,6 +65,7 @@ BAD_INPUT = {
     "--compile-cache": [(["--compile-cache=/proc/nope"], "--compile-cache /proc/nope: cannot create it")],
     "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument"),
                            (["--compile-cache=/tmp", "--no-compile-cache"], "not allowed with argument --compile-cache")],
+    "--gpu-autotune": [(["--gpu-autotune=1"], "--gpu-autotune: ignored explicit argument")],
 }
 
 # `python -m experiments.compare`'s flags, as above.
@@ -82,6 +83,7 @@ COMPARE_BAD_INPUT = {
     "--quiet": [(["--quiet=1"], "ignored explicit argument")],
     "--compile-cache": [(["--compile-cache=/proc/nope"], "cannot create it")],
     "--no-compile-cache": [(["--no-compile-cache=1"], "ignored explicit argument")],
+    "--gpu-autotune": [(["--gpu-autotune=1"], "ignored explicit argument")],
 }
 # `python -m experiments.evaluate RUN_DIR` ({run}: a run directory without a checkpoint yet) and
 # `certcheck`.
@@ -280,6 +282,18 @@ def test_a_run_writes_its_files(finished_run):
     rows = list(csv.DictReader(open(out / "curves.csv")))
     assert len(rows) == 2 * 5 and {r["seed"] for r in rows} == {"0", "1"}
     assert "env steps" in res.stdout and "steps/s" in res.stdout and "eval return" in res.stdout
+    assert json.loads((out / "run.json").read_text())["xla_gpu_autotune_level"] == "0"  # pinned by default
+
+
+def test_the_gpu_autotuner_is_pinned_unless_the_user_set_its_level():
+    from nblc_jax.xla_options import pin_gpu_autotuner
+
+    env = {}
+    assert pin_gpu_autotuner(env) == "0" and env["XLA_FLAGS"] == "--xla_gpu_autotune_level=0"
+    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/d"}
+    assert pin_gpu_autotuner(env) == "0" and env["XLA_FLAGS"] == "--xla_dump_to=/tmp/d --xla_gpu_autotune_level=0"
+    env = {"XLA_FLAGS": "--xla_gpu_autotune_level=4"}
+    assert pin_gpu_autotuner(env) == "4" and env["XLA_FLAGS"] == "--xla_gpu_autotune_level=4"
 
 
 def test_an_existing_run_directory_is_not_overwritten(finished_run):
