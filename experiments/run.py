@@ -105,10 +105,7 @@ def autotune_level(args) -> str:
     --gpu-autotune, or $XLA_FLAGS sets a level of its own, which is kept."""
     from nblc_jax.xla_options import pin_gpu_autotuner
 
-    if args.gpu_autotune:
-        return next((f.split("=", 1)[1] for f in os.environ.get("XLA_FLAGS", "").split()
-                     if f.lstrip("-").startswith("xla_gpu_autotune_level=")), "xla default")
-    return pin_gpu_autotuner()
+    return pin_gpu_autotuner(pin=not args.gpu_autotune)
 
 
 def add_cache_flags(p: argparse.ArgumentParser) -> None:

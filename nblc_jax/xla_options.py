@@ -77,26 +77,29 @@ def use_compilation_cache(path: str | None) -> None:
 AUTOTUNE_OPTION = "xla_gpu_autotune_level"
 
 
-def pin_gpu_autotuner(environ=None) -> str:
-    """Turns XLA's GPU autotuner off for the programs of this process, by appending
+def pin_gpu_autotuner(environ=None, pin: bool = True) -> str:
+    """Turns XLA's GPU autotuner off for the programs of this process (`pin`), by appending
     `--xla_gpu_autotune_level=0` to $XLA_FLAGS in `environ` (default os.environ), unless $XLA_FLAGS
-    already sets that level; returns the level in force: "0", the user's value, or "xla default".
+    already sets that level; returns the level in force: "0", the user's value, or "xla default"
+    (`pin=False`, nothing set).
 
     Why: at its default level XLA times candidate kernels (matrix products, fusion tilings) on
     the card at hand and keeps the fastest, so timing noise picks different kernels in two
     processes, on two machines, or in two runs of one command on one machine, and with them
     a different float rounding: the same seed's learning curve differs from run to run. At
     level 0 it compiles the same kernels everywhere: the default unicycle command gave the same
-    curves, to the last digit, on an H100 and on an H200 (docs/performance.md), where at the
-    default level three runs gave three sets of curves. The price is the heuristics' kernels:
-    about 17% more training time at the default sizes. XLA reads $XLA_FLAGS when JAX starts
-    its first backend, so this must run before that (the CLI calls it before anything touches a
-    device); on a CPU the option does nothing.
+    curves, to the last digit, on two H100 and two H200 machines (docs/performance.md), where
+    at the default level four compiles gave four sets of curves. The price is the heuristics'
+    kernels: about 17% more training time at the default sizes. XLA reads $XLA_FLAGS when JAX
+    starts its first backend, so this must run before that (the CLI calls it before anything
+    touches a device); on a CPU the option does nothing.
     """
     environ = os.environ if environ is None else environ
     flags = environ.get("XLA_FLAGS", "")
     for flag in flags.split():
         if flag.lstrip("-").startswith(AUTOTUNE_OPTION + "="):
             return flag.split("=", 1)[1]
+    if not pin:
+        return "xla default"
     environ["XLA_FLAGS"] = f"{flags} --{AUTOTUNE_OPTION}=0".strip()
     return "0"

@@ -294,6 +294,8 @@ def test_the_gpu_autotuner_is_pinned_unless_the_user_set_its_level():
     assert pin_gpu_autotuner(env) == "0" and env["XLA_FLAGS"] == "--xla_dump_to=/tmp/d --xla_gpu_autotune_level=0"
     env = {"XLA_FLAGS": "--xla_gpu_autotune_level=4"}
     assert pin_gpu_autotuner(env) == "4" and env["XLA_FLAGS"] == "--xla_gpu_autotune_level=4"
+    env = {}  # --gpu-autotune: nothing set, XLA's own default
+    assert pin_gpu_autotuner(env, pin=False) == "xla default" and env == {}
 
 
 def test_an_existing_run_directory_is_not_overwritten(finished_run):
