@@ -102,6 +102,10 @@ class Config:
     arm_accuracy: float = 0.0
     cbf_alpha: float = 5.0  # class-K gain in  grad h . f + alpha h >= 0
     cbf_margin: float = 0.0  # robustness margin: grad h . f + alpha h >= margin
+    # deadlock breaker of a barrier's projection (`filter.cbf_project`, docs/method.md section 3):
+    # a proposal lying d past the barrier's halfspace is moved by circulation * d along that
+    # halfspace's boundary, the way it leans, before it is projected; 0: off (before 2026-12-24)
+    circulation: float = 2.0
     oracle_alpha: float = 3.0  # first-order gain of the oracle's high-order CBF
     lyap_c: float = 0.1  # decrease rate in  grad V . f + c |s - s_goal|^2 <= delta
     lyap_slack_penalty: float = 0.1  # p in |a - a_nom|^2 + p delta^2 (delta in action units)
@@ -226,7 +230,7 @@ class Config:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be > 0")
         for name in (
             "value_coef", "entropy_coef", "cost_limit", "lagrange_init", "lyap_c",
-            "lyap_slack_penalty", "lambda_b", "lambda_l", "cbf_margin",
+            "lyap_slack_penalty", "lambda_b", "lambda_l", "cbf_margin", "circulation",
             "cert_pretrain_steps", "replay_perturb", "label_delay", "barrier_eps", "barrier_dot_eps",
             "cert_epochs", "cert_extra_steps", "cert_warm_start",
             "barrier_buffer", "barrier_safe_margin",

@@ -91,6 +91,7 @@ def cbf_project(
     backup: Callable[[Array], Array] | None = None,
     step: Callable[[Array, Array], Array] | None = None,
     dt: float | None = None,
+    circulation: float = 0.0,
 ) -> tuple[Array, dict[str, Array]]:
     """Filters one proposed action through a control barrier function (and optionally a CLF).
 
@@ -136,6 +137,16 @@ def cbf_project(
       step, dt: with dynamics=None, the env's differentiable discrete step (s, a) -> s' and its
         length: the conditions become discrete-time, e.g. h(s') - h(s) >= -alpha dt h(s) + margin
         dt, linearised in a and re-solved `iters` times.
+      circulation: kappa >= 0, the deadlock breaker of mode="project" (0: off). A proposal that
+        lies a distance d past the barrier's halfspace {gb . a + b0 >= 0} is first moved by
+        kappa d along t = +-`circulation_direction(gb)`, which is parallel to that halfspace's
+        boundary, and then projected as above; the sign is that of t . clip(a_nom), the way the
+        proposal already leans along the boundary (+ where it leans neither way). Without it a
+        proposal pointing straight into the barrier (a = -s gb) is projected onto the boundary's
+        foot and the state can come to rest there; the shifted proposal slides along it. The
+        action returned is the exact projection of the shifted proposal, so it is certified
+        exactly as the unshifted one would be; where the shifted problem is infeasible the
+        unshifted solution is kept.
 
     Returns:
       (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != clip(a_nom)),
@@ -163,16 +174,24 @@ def cbf_project(
         a = jnp.where(ok, a_nom, a_backup)
         feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
     elif mode == "project":
-        def round_at(a):
+        def round_at(a, origin=a_given):
             b0, gb = linearize_condition(barrier_condition, a)
             if lyap_condition is None:
-                a, _, feasible = project_halfspace_box(a_given, gb, -b0, a_low, a_high)
+                a, _, feasible = project_halfspace_box(origin, gb, -b0, a_low, a_high)
             else:
                 r, q = _lyapunov_halfspace(lyap_condition, a)
-                a, _, feasible = project_soft(a_given, q, r, slack_penalty, a_low, a_high, gb, -b0)
+                a, _, feasible = project_soft(origin, q, r, slack_penalty, a_low, a_high, gb, -b0)
             return a, feasible, gb
 
         a, feasible, gb = _rounds(round_at, a_nom, iters)
+        if circulation > 0 and a_nom.shape[-1] >= 2:
+            b0, gb = linearize_condition(barrier_condition, a)
+            depth = jnp.maximum(0.0, -(b0 + dot(gb, a_nom))) / jnp.maximum(jnp.sqrt(dot(gb, gb)), 1e-12)
+            t = circulation_direction(gb)
+            lean = jnp.where(dot(t, a_nom) < 0, -1.0, 1.0)  # the way the proposal already turns
+            shifted = a_given + circulation * depth * lean * t
+            a_c, feasible_c, _ = _rounds(lambda x: round_at(x, shifted), a, iters)
+            a = jnp.where(feasible & feasible_c & (depth > 0), a_c, a)
         a = jnp.where(feasible, a, fallback(gb))
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
@@ -318,6 +337,19 @@ def _rounds(round_at, a0: Array, iters: int):
     if iters > 1:
         out = jax.lax.fori_loop(1, iters, lambda _, carry: round_at(carry[0]), out)
     return out
+
+
+def circulation_direction(g: Array) -> Array:
+    """J g / |J g| for the fixed skew-symmetric J that pairs the action axes (0, 1), (2, 3), ...
+    as (a_0, a_1) -> (-a_1, a_0): a unit vector orthogonal to g (g . J g = 0 for any skew J),
+    which turns the same way as g turns. (m,) -> (m,); 0 where J g = 0 (m = 1, or an odd m's
+    last axis alone in g)."""
+    m = g.shape[-1]
+    pairs = m - m % 2
+    jg = jnp.stack([-g[1:pairs:2], g[0:pairs:2]], axis=-1).reshape(pairs)
+    jg = jnp.concatenate([jg, jnp.zeros(m - pairs, g.dtype)])
+    norm = jnp.sqrt(dot(jg, jg))
+    return jnp.where(norm > 1e-12, jg / jnp.where(norm > 1e-12, norm, 1.0), 0.0)
 
 
 def box_probes(a_low: Array, a_high: Array) -> Array:

@@ -122,7 +122,7 @@ def make_action_filter(config, env, certs, spec=None, guarded=None):
             V=V, c=config.lyap_c, s_goal=s_goal, goal_mask=goal_mask,
             slack_penalty=penalty, mode=config.filter_mode,
             iters=motion["iters"], margin=config.cbf_margin, step=motion["step"], dt=motion["dt"],
-            backup=pieces.backup_action,
+            backup=pieces.backup_action, circulation=config.circulation,
         )
 
     def passthrough(a_nom):

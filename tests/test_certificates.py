@@ -118,7 +118,7 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     box = dict(a_low=-jnp.ones(2), a_high=jnp.ones(2))
     lyap = dict(c=config.lyap_c, s_goal=goal, goal_mask=env.goal_mask, slack_penalty=config.lyap_slack_penalty)
     if algo == "nblc":
-        common = dict(alpha=config.cbf_alpha, backup=env.backup_action, **box)
+        common = dict(alpha=config.cbf_alpha, backup=env.backup_action, circulation=config.circulation, **box)
         ref_off = jax.jit(lambda s, a: cbf_project(h, env.dynamics, s, a, **common))
         ref_on = jax.jit(lambda s, a: cbf_project(h, env.dynamics, s, a, V=V, **common, **lyap))
     else:

@@ -26,6 +26,7 @@ from nblc_jax.config import Config, ConfigError
         ({"motion": "implicit"}, "unknown motion"),
         ({"lagrangian": "yes"}, "unknown lagrangian 'yes'; choose one of: auto, on, off"),
         ({"cert_extra_steps": -1}, "cert_extra_steps=-1: must be >= 0"),
+        ({"circulation": -1.0}, "circulation=-1.0: must be >= 0"),
         ({"num_envs": 10, "unroll_length": 3, "num_minibatches": 4}, "not divisible"),
     ],
 )

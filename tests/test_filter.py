@@ -287,3 +287,76 @@ def test_filter_vmaps_over_a_batch():
     assert a.shape == (64, 2) and info["intervened"].shape == (64,)
     single = cbf_project(h, ENV.dynamics, S[7], A[7], alpha=2.0, a_low=LOW, a_high=HIGH)[0]
     np.testing.assert_allclose(a[7], single, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_circulation_slides_a_head_on_proposal_along_the_boundary(variant):
+    """A wall x > 0 for the single integrator ds/dt = a, the state on it, the proposal straight
+    into it: the plain projection stops dead (a = 0), the circulating one slides along the wall
+    (the way the proposal leans, else J's) by kappa times the depth of the proposal past the
+    halfspace, and stays certified."""
+    h, f = lambda s: s[0], lambda s, a: a
+    s = jnp.zeros(2)
+    def project(a, kappa):  # kappa is static: 0 builds the filter without the breaker
+        return VARIANTS[variant](lambda a: cbf_project(
+            h, f, s, a, alpha=1.0, a_low=LOW, a_high=HIGH, circulation=kappa))(a)
+
+    head_on = jnp.array([-0.8, 0.0])
+    np.testing.assert_allclose(project(head_on, 0.0)[0], [0.0, 0.0], atol=1e-6)
+    a, info = project(head_on, 0.5)
+    np.testing.assert_allclose(a, [0.0, 0.4], atol=1e-6)  # J (1, 0) = (0, 1), depth 0.8
+    assert float(info["barrier_margin"]) >= -1e-6 and float(info["feasible"]) == 1.0
+    a, _ = project(jnp.array([-0.8, -0.3]), 0.5)  # leaning down: slides down, 0.4 further
+    np.testing.assert_allclose(a, [0.0, -0.7], atol=1e-6)
+    a, _ = project(jnp.array([-0.8, -0.9]), 2.0)  # the box bounds the slide: a_1 >= -1
+    np.testing.assert_allclose(a, [0.0, -1.0], atol=1e-6)
+    certified = jnp.array([0.3, -0.2])  # inside the halfspace: passed on unchanged
+    np.testing.assert_allclose(project(certified, 0.5)[0], certified, atol=1e-7)
+
+
+def test_circulation_direction_is_a_unit_tangent_turning_one_way():
+    from nblc_jax.filter import circulation_direction
+
+    for g in ([1.0, 0.0], [3.0, -4.0], [1.0, 2.0, 3.0], [0.5, -1.0, 2.0, 0.1]):
+        g = jnp.array(g)
+        t = circulation_direction(g)
+        assert abs(float(jnp.dot(g, t))) < 1e-6 and float(jnp.linalg.norm(t)) == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(circulation_direction(jnp.array([2.0, 0.0])), [0.0, 1.0], atol=1e-7)
+    np.testing.assert_allclose(circulation_direction(jnp.array([-2.0, 0.0])), [0.0, -1.0], atol=1e-7)
+    for g in ([2.0], [0.0, 0.0, 1.0]):  # nothing to turn into: no slide
+        np.testing.assert_allclose(circulation_direction(jnp.array(g)), 0.0)
+
+
+@functools.lru_cache(maxsize=None)
+def circulating_filter(net_seed: int):
+    h = random_barrier(net_seed)
+    return jax.jit(lambda s, a: cbf_project(h, ENV.dynamics, s, a, alpha=2.0, a_low=LOW, a_high=HIGH,
+                                            circulation=2.0))
+
+
+@HYP
+@given(st.integers(0, 10_000), st.integers(0, 3))
+def test_circulation_keeps_every_action_certified_and_is_the_shifted_projection(seed, net_seed):
+    """With the breaker on, the action is still boxed and certified wherever any action is, and
+    it is the exact projection of the proposal shifted by 2 d along the boundary, the way it leans."""
+    from nblc_jax.filter import circulation_direction
+
+    rng = np.random.default_rng(seed)
+    h = random_barrier(net_seed)
+    s = random_state(rng)
+    a_nom = jnp.asarray(rng.uniform(-1, 1, 2) * rng.choice([1.0, 2.0]), jnp.float32)
+    a, info = circulating_filter(net_seed)(s, a_nom)
+    a = np.asarray(a)
+    assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1 + 1e-6)
+    cond = lambda a: float(lie_derivative(h, ENV.dynamics, s, jnp.asarray(a, jnp.float32))[1] + 2.0 * h(s))
+    c0 = cond(np.zeros(2))
+    gc = np.array([cond(np.eye(2)[i]) - c0 for i in range(2)])
+    if c0 + np.sum(np.abs(gc)) > 1e-4:  # feasible with room: certified, and the shifted projection
+        assert float(info["feasible"]) == 1.0 and cond(a) >= -1e-4
+        a_clip = np.clip(np.asarray(a_nom), -1, 1)
+        depth = max(0.0, -(c0 + gc @ a_clip)) / np.linalg.norm(gc)
+        t = np.asarray(circulation_direction(jnp.asarray(gc, jnp.float32)))
+        leans = [-1.0 if t @ a_clip < 0 else 1.0] if abs(t @ a_clip) > 1e-5 else [1.0, -1.0]  # a tie: either
+        refs = [scipy_projection(np.asarray(a_nom) + 2.0 * depth * lean * t, gc, -c0, -np.ones(2), np.ones(2)).x
+                for lean in leans]
+        assert min(np.max(np.abs(a - ref)) for ref in refs) <= 2e-3
