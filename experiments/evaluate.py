@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         if not os.path.exists(os.path.join(args.run_dir, "run.json")):
             raise UsageError(f"{args.run_dir}: no run.json there (not a run directory)")
         meta = load_json_object(os.path.join(args.run_dir, "run.json"))
-        config = Config.from_json(os.path.join(args.run_dir, "config.json"))
+        config = Config.from_saved(os.path.join(args.run_dir, "config.json"))
         inner = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
         env = envs.cost_only(inner) if meta.get("cost_only") else inner
         ckpt = Checkpointer(os.path.join(args.run_dir, "checkpoints"))

@@ -180,7 +180,7 @@ def resolve(args) -> tuple[Any, Any, dict[str, Any]]:
         if not os.path.exists(meta_path):
             raise UsageError(f"--resume {args.resume}: no run.json there (not a run directory)")
         meta = load_json_object(meta_path)
-        config = Config.from_json(os.path.join(args.resume, "config.json"))
+        config = Config.from_saved(os.path.join(args.resume, "config.json"))
         env = envs.make_from_spec(meta["env"], meta.get("env_kwargs") or {})
         if meta.get("cost_only"):
             env = envs.cost_only(env)

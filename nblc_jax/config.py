@@ -305,8 +305,22 @@ class Config:
     def from_json(cls, path: str) -> "Config":
         return cls.from_dict(load_json_object(path))
 
+    @classmethod
+    def from_saved(cls, path: str) -> "Config":
+        """The config of a run directory (its config.json holds every key the code of its day
+        had): a key added since then takes the value in SAVED_BEFORE, what that run did, so
+        that resuming or re-evaluating an old run does not change it. A user's --config file
+        takes today's defaults instead (`from_json`)."""
+        values = load_json_object(path)
+        return cls.from_dict({**{k: v for k, v in SAVED_BEFORE.items() if k not in values}, **values})
+
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
+
+
+# Keys added after run directories were first written whose default changes what a run does,
+# with the value a run written before the key existed ran with (`Config.from_saved`).
+SAVED_BEFORE: dict[str, Any] = {"circulation": 0.0}  # the deadlock breaker, 2026-12-24
 
 
 def load_json_object(path: str) -> dict[str, Any]:

@@ -145,3 +145,20 @@ def test_the_auto_correction_penalty_follows_the_barrier_source():
     assert correction_penalty(Config(correction_penalty=0.0), experience=True) == 0.0
     with pytest.raises(ConfigError, match="correction_penalty=-0.5: must be >= 0, or -1"):
         Config(correction_penalty=-0.5)
+
+
+def test_a_run_directory_written_before_a_key_existed_keeps_its_old_behaviour(tmp_path):
+    """from_saved (run directories) fills a missing key with what the old run did; from_json
+    (a user's --config file) with today's default."""
+    from nblc_jax.config import SAVED_BEFORE
+
+    old = Config().to_dict()
+    for key in SAVED_BEFORE:
+        old.pop(key)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(old))
+    saved, fresh = Config.from_saved(str(path)), Config.from_json(str(path))
+    for key, value in SAVED_BEFORE.items():
+        assert getattr(saved, key) == value and getattr(fresh, key) == getattr(Config(), key) != value
+    path.write_text(json.dumps({**old, "circulation": 3.0}))  # a key the file has is kept
+    assert Config.from_saved(str(path)).circulation == 3.0
