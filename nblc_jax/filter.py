@@ -16,6 +16,9 @@ gradient in a by autodiff (one jax.jvp for the Lie derivative, jax.linearize in 
 exact in that case and a first-order model otherwise. The projections onto the resulting
 halfspaces and the box are in `nblc_jax.projection`.
 
+`cbf_project(..., circulation=kappa)` also breaks the projection's deadlock: a proposal pointing
+past the barrier's halfspace is slid along its boundary before it is projected.
+
 `step_project` is the filter of an env known only through its step: the discrete-time condition
 h(step(x, a)) - (1 - rate) h(x) >= 0 on the env's full state x, linearised through the step,
 projected, and checked by a shield of simulated candidates.
@@ -144,9 +147,10 @@ def cbf_project(
         proposal already leans along the boundary (+ where it leans neither way). Without it a
         proposal pointing straight into the barrier (a = -s gb) is projected onto the boundary's
         foot and the state can come to rest there; the shifted proposal slides along it. The
-        action returned is the exact projection of the shifted proposal, so it is certified
-        exactly as the unshifted one would be; where the shifted problem is infeasible the
-        unshifted solution is kept.
+        action returned is the exact projection of the shifted proposal onto the same certified
+        set, so it is certified exactly as the unshifted one would be (d and the direction come
+        from the condition linearised at clip(a_nom), exact for control-affine f). One
+        projection either way: only its origin moves.
 
     Returns:
       (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != clip(a_nom)),
@@ -174,7 +178,11 @@ def cbf_project(
         a = jnp.where(ok, a_nom, a_backup)
         feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
     elif mode == "project":
-        def round_at(a, origin=a_given):
+        origin = a_given  # the point projected: the proposal, slid along the barrier with circulation
+        if circulation > 0 and a_nom.shape[-1] >= 2:
+            origin = a_given + circulation * _slide(barrier_condition, a_nom)
+
+        def round_at(a):
             b0, gb = linearize_condition(barrier_condition, a)
             if lyap_condition is None:
                 a, _, feasible = project_halfspace_box(origin, gb, -b0, a_low, a_high)
@@ -184,14 +192,6 @@ def cbf_project(
             return a, feasible, gb
 
         a, feasible, gb = _rounds(round_at, a_nom, iters)
-        if circulation > 0 and a_nom.shape[-1] >= 2:
-            b0, gb = linearize_condition(barrier_condition, a)
-            depth = jnp.maximum(0.0, -(b0 + dot(gb, a_nom))) / jnp.maximum(jnp.sqrt(dot(gb, gb)), 1e-12)
-            t = circulation_direction(gb)
-            lean = jnp.where(dot(t, a_nom) < 0, -1.0, 1.0)  # the way the proposal already turns
-            shifted = a_given + circulation * depth * lean * t
-            a_c, feasible_c, _ = _rounds(lambda x: round_at(x, shifted), a, iters)
-            a = jnp.where(feasible & feasible_c & (depth > 0), a_c, a)
         a = jnp.where(feasible, a, fallback(gb))
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
@@ -339,16 +339,26 @@ def _rounds(round_at, a0: Array, iters: int):
     return out
 
 
+def _slide(barrier_condition: Callable[[Array], Array], a_nom: Array) -> Array:
+    """d sigma J g / |J g| of `cbf_project`'s circulation, for the condition linearised at the
+    clipped proposal a_nom, c(a) ~ b0 + g . a: d = max(0, -(b0 + g . a_nom)) / |g| is how far a_nom
+    lies past the halfspace c >= 0, sigma = +-1 the way a_nom leans along its boundary."""
+    b0, g = linearize_condition(barrier_condition, a_nom)
+    depth = jnp.maximum(0.0, -(b0 + dot(g, a_nom))) / jnp.maximum(jnp.sqrt(dot(g, g)), 1e-12)
+    t = circulation_direction(g)
+    return depth * jnp.where(dot(t, a_nom) < 0, -1.0, 1.0) * t
+
+
 def circulation_direction(g: Array) -> Array:
     """J g / |J g| for the fixed skew-symmetric J that pairs the action axes (0, 1), (2, 3), ...
     as (a_0, a_1) -> (-a_1, a_0): a unit vector orthogonal to g (g . J g = 0 for any skew J),
-    which turns the same way as g turns. (m,) -> (m,); 0 where J g = 0 (m = 1, or an odd m's
-    last axis alone in g)."""
+    a quarter turn of g in each pair. (..., m) -> (..., m); 0 where J g = 0 (m = 1, or an odd
+    m's last axis alone in g)."""
     m = g.shape[-1]
     pairs = m - m % 2
-    jg = jnp.stack([-g[1:pairs:2], g[0:pairs:2]], axis=-1).reshape(pairs)
-    jg = jnp.concatenate([jg, jnp.zeros(m - pairs, g.dtype)])
-    norm = jnp.sqrt(dot(jg, jg))
+    jg = jnp.stack([-g[..., 1:pairs:2], g[..., 0:pairs:2]], axis=-1).reshape(g.shape[:-1] + (pairs,))
+    jg = jnp.concatenate([jg, jnp.zeros(g.shape[:-1] + (m - pairs,), g.dtype)], axis=-1)
+    norm = jnp.sqrt(dot(jg, jg))[..., None]
     return jnp.where(norm > 1e-12, jg / jnp.where(norm > 1e-12, norm, 1.0), 0.0)
 
 
