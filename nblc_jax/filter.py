@@ -148,9 +148,8 @@ def cbf_project(
         proposal pointing straight into the barrier (a = -s gb) is projected onto the boundary's
         foot and the state can come to rest there; the shifted proposal slides along it. The
         action returned is the exact projection of the shifted proposal onto the same certified
-        set, so it is certified exactly as the unshifted one would be (d and the direction come
-        from the condition linearised at clip(a_nom), exact for control-affine f). One
-        projection either way: only its origin moves.
+        set, so it is certified exactly as the unshifted one would be; where the shifted problem
+        is infeasible the unshifted solution is kept. Cost: a second projection.
 
     Returns:
       (a_safe (m,), info) with scalar entries: intervened (1.0 when a_safe != clip(a_nom)),
@@ -178,11 +177,7 @@ def cbf_project(
         a = jnp.where(ok, a_nom, a_backup)
         feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
     elif mode == "project":
-        origin = a_given  # the point projected: the proposal, slid along the barrier with circulation
-        if circulation > 0 and a_nom.shape[-1] >= 2:
-            origin = a_given + circulation * _slide(barrier_condition, a_nom)
-
-        def round_at(a):
+        def round_at(a, origin=a_given):
             b0, gb = linearize_condition(barrier_condition, a)
             if lyap_condition is None:
                 a, _, feasible = project_halfspace_box(origin, gb, -b0, a_low, a_high)
@@ -192,6 +187,16 @@ def cbf_project(
             return a, feasible, gb
 
         a, feasible, gb = _rounds(round_at, a_nom, iters)
+        if circulation > 0 and a_nom.shape[-1] >= 2:
+            # the slide, from the condition linearised at the unshifted solution a; the shifted
+            # proposal is then projected again from a
+            b0, gb = linearize_condition(barrier_condition, a)
+            depth = jnp.maximum(0.0, -(b0 + dot(gb, a_nom))) / jnp.maximum(jnp.sqrt(dot(gb, gb)), 1e-12)
+            t = circulation_direction(gb)
+            lean = jnp.where(dot(t, a_nom) < 0, -1.0, 1.0)  # the way the proposal already turns
+            shifted = a_given + circulation * depth * lean * t
+            a_c, feasible_c, _ = _rounds(lambda x: round_at(x, shifted), a, iters)
+            a = jnp.where(feasible & feasible_c & (depth > 0), a_c, a)
         a = jnp.where(feasible, a, fallback(gb))
     else:
         raise ValueError(f"unknown filter mode {mode!r}; choose project or reject")
@@ -337,16 +342,6 @@ def _rounds(round_at, a0: Array, iters: int):
     if iters > 1:
         out = jax.lax.fori_loop(1, iters, lambda _, carry: round_at(carry[0]), out)
     return out
-
-
-def _slide(barrier_condition: Callable[[Array], Array], a_nom: Array) -> Array:
-    """d sigma J g / |J g| of `cbf_project`'s circulation, for the condition linearised at the
-    clipped proposal a_nom, c(a) ~ b0 + g . a: d = max(0, -(b0 + g . a_nom)) / |g| is how far a_nom
-    lies past the halfspace c >= 0, sigma = +-1 the way a_nom leans along its boundary."""
-    b0, g = linearize_condition(barrier_condition, a_nom)
-    depth = jnp.maximum(0.0, -(b0 + dot(g, a_nom))) / jnp.maximum(jnp.sqrt(dot(g, g)), 1e-12)
-    t = circulation_direction(g)
-    return depth * jnp.where(dot(t, a_nom) < 0, -1.0, 1.0) * t
 
 
 def circulation_direction(g: Array) -> Array:
