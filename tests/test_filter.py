@@ -52,6 +52,14 @@ def random_state(rng):
     )
 
 
+def affine_barrier_condition(h, s):
+    """The barrier condition with alpha = 2 at s, c(a) = grad h(s) . f(s, a) + 2 h(s), as a float
+    function, and its affine form c(a) = c0 + gc . a (exact: the unicycle is control-affine)."""
+    cond = lambda a: float(lie_derivative(h, ENV.dynamics, s, jnp.asarray(a, jnp.float32))[1] + 2.0 * h(s))  # noqa: E731
+    c0 = cond(np.zeros(2))
+    return cond, c0, np.array([cond(np.eye(2)[i]) - c0 for i in range(2)])
+
+
 def scipy_projection(x, g, b, low, high, q=None, r=None, p=None):
     """min |a - x|^2 (+ p max(0, q.a + r)^2)  s.t.  g.a >= b, box, by SLSQP from several starts."""
     x, g = np.asarray(x, np.float64), np.asarray(g, np.float64)
@@ -177,10 +185,7 @@ def test_cbf_project_is_safe_minimal_and_boxed(variant, seed, net_seed):
     a = np.asarray(a)
     assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1 + 1e-6)
     assert all(np.isfinite(float(v)) for v in info.values())
-    # The barrier condition is affine in a for this control-affine system: c(a) = c0 + gc . a.
-    cond = lambda a: float(lie_derivative(h, ENV.dynamics, s, jnp.asarray(a, jnp.float32))[1] + 2.0 * h(s))
-    c0 = cond(np.zeros(2))
-    gc = np.array([cond(np.eye(2)[i]) - c0 for i in range(2)])
+    cond, c0, gc = affine_barrier_condition(h, s)
     feasible_true = c0 + np.sum(np.abs(gc)) >= 0
     if feasible_true and c0 + np.sum(np.abs(gc)) > 1e-4:
         assert float(info["feasible"]) == 1.0
@@ -348,9 +353,7 @@ def test_circulation_keeps_every_action_certified_and_is_the_shifted_projection(
     a, info = circulating_filter(net_seed)(s, a_nom)
     a = np.asarray(a)
     assert np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1 + 1e-6)
-    cond = lambda a: float(lie_derivative(h, ENV.dynamics, s, jnp.asarray(a, jnp.float32))[1] + 2.0 * h(s))
-    c0 = cond(np.zeros(2))
-    gc = np.array([cond(np.eye(2)[i]) - c0 for i in range(2)])
+    cond, c0, gc = affine_barrier_condition(h, s)
     if c0 + np.sum(np.abs(gc)) > 1e-4:  # feasible with room: certified, and the shifted projection
         assert float(info["feasible"]) == 1.0 and cond(a) >= -1e-4
         a_clip = np.clip(np.asarray(a_nom), -1, 1)
