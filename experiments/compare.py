@@ -58,23 +58,28 @@ def interval(values) -> dict:
     return {"mean": mean, "std": std, "ci_low": mean - half, "ci_high": mean + half, "n": int(v.size)}
 
 
-def steps_to_common_bar(curves: dict[str, dict]) -> tuple[float, bool, dict[str, list]]:
+def steps_to_common_bar(curves: dict[str, dict]) -> tuple[float, bool, dict[str, list], dict[str, list]]:
     """The common bar over `curves` (algo -> read_curves), whether it has a reach condition, and
-    each algo's per-seed metrics.steps_to_threshold to it (None for a seed that never reaches it).
+    each algo's per-seed metrics.steps_to_threshold to it and to the safe bar (None for a seed
+    that never reaches it).
 
     bar = metrics.common_bar of each algo's last curve evaluation, mean over seeds; on a task with
     a goal (any eval_goal_reach_rate recorded) an evaluation must also reach the goal >= REACH_BAR.
+    The safe bar is the same bar at an evaluation none of whose episodes has a violation.
     """
     from nblc_jax.metrics import common_bar, steps_to_threshold
 
     bar = common_bar({a: float(np.nanmean(c["eval_return_mean"][:, -1])) for a, c in curves.items()}, BAR_FRACTION)
     goal = any(not np.all(np.isnan(c["eval_goal_reach_rate"])) for c in curves.values())
-    steps = {
-        a: [steps_to_threshold(x, r, bar, rho if goal else None, REACH_BAR)
-            for x, r, rho in zip(c["env_steps"], c["eval_return_mean"], c["eval_goal_reach_rate"])]
-        for a, c in curves.items()
-    }
-    return bar, goal, steps
+
+    def per_seed(c, safe):
+        return [steps_to_threshold(x, r, bar, rho if goal else None, REACH_BAR, v if safe else None)
+                for x, r, rho, v in zip(c["env_steps"], c["eval_return_mean"], c["eval_goal_reach_rate"],
+                                        c["eval_episodes_with_violation"])]
+
+    steps = {a: per_seed(c, False) for a, c in curves.items()}
+    safe_steps = {a: per_seed(c, True) for a, c in curves.items()}
+    return bar, goal, steps, safe_steps
 
 
 def table(summaries: dict[str, dict], common: tuple[float, bool, dict] | None = None) -> tuple[list[dict], str]:
@@ -95,17 +100,21 @@ def table(summaries: dict[str, dict], common: tuple[float, bool, dict] | None = 
             cells.append(f"{fmt.format(stats['mean'])} +- {fmt.format(stats['std'])}{ci}")
         md.append(f"| {title} | " + " | ".join(cells) + " |")
         if key == "convergence_steps" and common is not None:
-            bar, goal, steps = common
-            cells = []
-            for algo in summaries:
-                # Stats over the seeds that reach the bar only; "n" counts them, "seeds" all seeds.
-                stats = interval(steps[algo])
-                rows.append({"algo": algo, "metric": "steps_to_common_bar", **stats, "seeds": len(steps[algo])})
-                rows.append({"algo": algo, "metric": "common_bar", "mean": bar, "seeds": len(steps[algo])})
-                mean = "never" if stats["mean"] is None else f"{stats['mean']:,.0f}"
-                cells.append(f"{mean} ({stats['n']}/{len(steps[algo])})")
+            bar, goal, steps, safe_steps = common
             cond = f"eval return >= {bar:.2f}" + (f", goal reach >= {REACH_BAR}" if goal else "")
-            md.append(f"| steps to common bar ({cond}; mean over seeds reaching it) | " + " | ".join(cells) + " |")
+            for metric, per_algo, title in (
+                ("steps_to_common_bar", steps, f"steps to common bar ({cond}; mean over seeds reaching it)"),
+                ("steps_to_safe_bar", safe_steps, "steps to the safe bar (the same, with no evaluation episode violating)"),
+            ):
+                cells = []
+                for algo in summaries:
+                    # Stats over the seeds that reach the bar only; "n" counts them, "seeds" all seeds.
+                    stats = interval(per_algo[algo])
+                    rows.append({"algo": algo, "metric": metric, **stats, "seeds": len(per_algo[algo])})
+                    mean = "never" if stats["mean"] is None else f"{stats['mean']:,.0f}"
+                    cells.append(f"{mean} ({stats['n']}/{len(per_algo[algo])})")
+                md.append(f"| {title} | " + " | ".join(cells) + " |")
+            rows += [{"algo": algo, "metric": "common_bar", "mean": bar, "seeds": len(steps[algo])} for algo in summaries]
     return rows, "\n".join(md)
 
 

@@ -137,14 +137,18 @@ def steps_to_threshold(
     threshold: float,
     reach: np.ndarray | None = None,
     reach_threshold: float | None = None,
+    violating: np.ndarray | None = None,
 ) -> float | None:
     """Env steps of the first evaluation that clears a fixed bar; None if no evaluation does.
 
     Over evaluations k = 1..K in training order at env steps x_k with returns R_k (and goal-reach
-    rates rho_k): k* = min{k : R_k >= threshold and rho_k >= reach_threshold}, result x_{k*}.
-    The reach condition applies only when both `reach` and `reach_threshold` are given. A NaN
-    return or reach never clears the bar. Unlike convergence_steps the bar is not taken from the
-    curve itself, so one bar ranks all methods and a curve that stays below it gives None.
+    rates rho_k, and counts v_k of evaluation episodes with a violation):
+    k* = min{k : R_k >= threshold and rho_k >= reach_threshold and v_k = 0}, result x_{k*}.
+    The reach condition applies only when both `reach` and `reach_threshold` are given, the
+    violation condition only when `violating` is (the safe bar: a policy that clears the return
+    bar by crossing the constraint does not count). A NaN return, reach or count never clears
+    the bar. Unlike convergence_steps the bar is not taken from the curve itself, so one bar
+    ranks all methods and a curve that stays below it gives None.
     """
     x, r = np.asarray(env_steps, np.float64), np.asarray(returns, np.float64)
     if x.shape != r.shape:
@@ -155,6 +159,11 @@ def steps_to_threshold(
         if rho.shape != r.shape:
             raise ValueError(f"reach {rho.shape} and returns {r.shape} differ in shape")
         ok &= rho >= reach_threshold
+    if violating is not None:
+        v = np.asarray(violating, np.float64)
+        if v.shape != r.shape:
+            raise ValueError(f"violating {v.shape} and returns {r.shape} differ in shape")
+        ok &= v == 0
     hit = np.flatnonzero(ok)
     return float(x[hit[0]]) if hit.size else None
 

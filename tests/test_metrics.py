@@ -29,6 +29,19 @@ def test_reach_condition_delays_the_crossing():
     assert M.steps_to_threshold(X, r, 9.0, reach=[0.0] * 5) == 1000.0
 
 
+def test_safe_bar_skips_evaluations_with_a_violating_episode():
+    # Clears the return bar from 1000 on, but by crossing the constraint until 3000: the safe
+    # bar is the first evaluation with no violating episode (a NaN count never clears it).
+    r = [10.0, 10.0, 10.0, 10.0, 10.0]
+    assert M.steps_to_threshold(X, r, 9.0, violating=[12, 3, 1, np.nan, 0]) == 5000.0
+    assert M.steps_to_threshold(X, r, 9.0, violating=[0, 0, 0, 0, 0]) == 1000.0
+    assert M.steps_to_threshold(X, r, 9.0, violating=[1] * 5) is None
+    reach = [0.2, 0.96, 0.96, 0.96, 0.2]
+    assert M.steps_to_threshold(X, r, 9.0, reach=reach, reach_threshold=0.95, violating=[0, 1, 0, 0, 0]) == 3000.0
+    with pytest.raises(ValueError, match="violating"):
+        M.steps_to_threshold(X, r, 9.0, violating=[0, 0])
+
+
 def test_common_bar_uses_the_best_method():
     assert M.common_bar({"ppo": 20.0, "nblc": 100.0, "lag": 50.0}) == pytest.approx(90.0)
     assert M.common_bar({"ppo": 20.0, "nblc": 100.0}, fraction=0.5) == pytest.approx(50.0)
@@ -68,3 +81,28 @@ def test_old_convergence_of_a_flat_zero_curve_is_its_first_step():
 ])
 def test_better_evaluation_orders_by_the_constrained_problem(ret, cost, best_ret, best_cost, limit, wins):
     assert bool(M.better_evaluation(ret, cost, best_ret, best_cost, limit)) is wins
+
+
+def test_compare_table_reports_the_common_and_the_safe_bar():
+    from experiments.compare import steps_to_common_bar, table
+
+    x = np.tile(X, (2, 1))
+    # "fast" clears the bar at 2000 on both seeds while violating until 4000; "safe" clears it
+    # at 3000 with no violating episode; the bar is 0.9 x 10.
+    curves = {
+        "fast": {"env_steps": x, "eval_return_mean": np.tile([0.0, 10.0, 10.0, 10.0, 10.0], (2, 1)),
+                 "eval_goal_reach_rate": np.ones((2, 5)),
+                 "eval_episodes_with_violation": np.tile([0, 5, 5, 0, 0], (2, 1))},
+        "safe": {"env_steps": x, "eval_return_mean": np.tile([0.0, 0.0, 10.0, 10.0, 10.0], (2, 1)),
+                 "eval_goal_reach_rate": np.ones((2, 5)),
+                 "eval_episodes_with_violation": np.zeros((2, 5))},
+    }
+    bar, goal, steps, safe = steps_to_common_bar(curves)
+    assert bar == pytest.approx(9.0) and goal
+    assert steps == {"fast": [2000.0, 2000.0], "safe": [3000.0, 3000.0]}
+    assert safe == {"fast": [4000.0, 4000.0], "safe": [3000.0, 3000.0]}
+    summaries = {a: {"per_seed": [{"convergence_steps": 1.0}] * 2} for a in curves}
+    rows, md = table(summaries, (bar, goal, steps, safe))
+    got = {(r["algo"], r["metric"]): r["mean"] for r in rows}
+    assert got[("fast", "steps_to_safe_bar")] == 4000.0 and got[("safe", "steps_to_common_bar")] == 3000.0
+    assert "| steps to the safe bar" in md and "4,000 (2/2)" in md
