@@ -5,7 +5,8 @@
 
 Each algorithm trains as `experiments.run` would (seeds vmapped) into DIR/ALGO/. Then DIR gets
 results.md and results.csv (each metric as mean +- std over seeds with a 95% t-interval; the
-steps to the common bar as the mean over the seeds that reach it and how many of how many) and
+steps to the common bar, and to the safe bar where no evaluation episode violates, as the mean
+over the seeds that reach it and how many of how many; docs/metrics.md) and
 figures equivalent to the paper's: fig4_reward, fig5_violation, fig6_safety_rate,
 fig7_stability, fig8_convergence, fig9_reward_to_constraint (one line per algorithm, a min-max
 band over seeds), and with --ablations fig10_ablation_reward, fig11_ablation_violation.
@@ -82,9 +83,10 @@ def steps_to_common_bar(curves: dict[str, dict]) -> tuple[float, bool, dict[str,
     return bar, goal, steps, safe_steps
 
 
-def table(summaries: dict[str, dict], common: tuple[float, bool, dict] | None = None) -> tuple[list[dict], str]:
+def table(summaries: dict[str, dict], common: tuple[float, bool, dict, dict] | None = None) -> tuple[list[dict], str]:
     """Rows (algo, metric, stats) and a Markdown table of `summaries` (algo -> summary.json);
-    `common` (steps_to_common_bar's result) adds the steps-to-common-bar row after convergence."""
+    `common` (steps_to_common_bar's result) adds the rows of the common and the safe bar after
+    convergence."""
     rows, md = [], []
     header = "| metric | " + " | ".join(summaries) + " |"
     md += [header, "|" + "---|" * (len(summaries) + 1)]
