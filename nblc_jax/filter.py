@@ -177,8 +177,8 @@ def cbf_project(
         a = jnp.where(ok, a_nom, a_backup)
         feasible = jnp.where(ok, True, barrier_condition(a_backup) >= 0.0)
     elif mode == "project":
-        def round_at(a, origin=a_given):
-            b0, gb = linearize_condition(barrier_condition, a)
+        def project_from(origin, a, b0, gb):
+            """origin projected with the barrier condition linearised at a as b0 + gb . x >= 0."""
             if lyap_condition is None:
                 a, _, feasible = project_halfspace_box(origin, gb, -b0, a_low, a_high)
             else:
@@ -186,16 +186,20 @@ def cbf_project(
                 a, _, feasible = project_soft(origin, q, r, slack_penalty, a_low, a_high, gb, -b0)
             return a, feasible, gb
 
+        def round_at(a, origin=a_given):
+            return project_from(origin, a, *linearize_condition(barrier_condition, a))
+
         a, feasible, gb = _rounds(round_at, a_nom, iters)
         if circulation > 0 and a_nom.shape[-1] >= 2:
             # the slide, from the condition linearised at the unshifted solution a; the shifted
-            # proposal is then projected again from a
+            # proposal is then projected again from a, its first round on that same linearisation
             b0, gb = linearize_condition(barrier_condition, a)
             depth = jnp.maximum(0.0, -(b0 + dot(gb, a_nom))) / jnp.maximum(jnp.sqrt(dot(gb, gb)), 1e-12)
             t = circulation_direction(gb)
             lean = jnp.where(dot(t, a_nom) < 0, -1.0, 1.0)  # the way the proposal already turns
             shifted = a_given + circulation * depth * lean * t
-            a_c, feasible_c, _ = _rounds(lambda x: round_at(x, shifted), a, iters)
+            first = project_from(shifted, a, b0, gb)
+            a_c, feasible_c, _ = _rounds(lambda x: round_at(x, shifted), a, iters, first=first)
             a = jnp.where(feasible & feasible_c & (depth > 0), a_c, a)
         a = jnp.where(feasible, a, fallback(gb))
     else:
@@ -332,13 +336,14 @@ def step_project(
     return a, info, (at(pick), at(0))  # candidate 0 is clip(a_nom)
 
 
-def _rounds(round_at, a0: Array, iters: int):
-    """`iters` linearise-and-project rounds a -> round_at(a) = (a', feasible, gradient), from a0.
+def _rounds(round_at, a0: Array, iters: int, first=None):
+    """`iters` linearise-and-project rounds a -> round_at(a) = (a', feasible, gradient), from a0;
+    `first`, when given, is round_at(a0) already computed.
 
     Past the first, the rounds run in a loop rather than unrolled: each unrolled copy of the
     projection (and of the env's step it linearises through) is compiled again.
     """
-    out = round_at(a0)
+    out = round_at(a0) if first is None else first
     if iters > 1:
         out = jax.lax.fori_loop(1, iters, lambda _, carry: round_at(carry[0]), out)
     return out
