@@ -343,8 +343,10 @@ def make_certificates(env, config) -> Certificates:
             err2 = jnp.sum((goal_mask * (s - goal)) ** 2)
             return jax.nn.relu(V(s_next) - V(s) + lyap_c * dt * err2)
 
-        l_eq6 = _masked_mean(jax.vmap(per_sample)(s_t, s_tp1, s_goal), valid)
-        return l_eq6, {"lyapunov/eq6_hinge": l_eq6}
+        hinge = jax.vmap(per_sample)(s_t, s_tp1, s_goal)
+        l_eq6 = _masked_mean(hinge, valid)
+        held = jax.lax.stop_gradient(_masked_mean((hinge <= 0).astype(jnp.float32), valid))
+        return l_eq6, {"lyapunov/eq6_hinge": l_eq6, "lyapunov/decrease_rate": held}
 
     # ------------------------------------------------------------------ buffers
     def uniform(key, k):

@@ -73,6 +73,22 @@ def test_barrier_loss_hinges_by_hand(certs):
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
 
 
+def test_lyapunov_decrease_rate_counts_the_transitions_that_meet_eq6(certs):
+    env, c, params = certs
+    goal = jnp.array([2.5, 2.5, 0.0, 0.0])
+    V = c.lyapunov(params[LYAPUNOV], goal)
+    rng = np.random.default_rng(0)
+    s = jnp.asarray(rng.uniform(-3, 3, (8, 4)), jnp.float32)
+    s_tp1 = jnp.concatenate([goal + 0.01 * (s[:5] - goal), s[5:] + (s[5:] - goal)])  # in, out
+    valid = jnp.array([1, 1, 1, 1, 0, 1, 1, 0], jnp.float32)
+    loss, m = c.lyapunov_loss(params[LYAPUNOV], s, s_tp1, jnp.broadcast_to(goal, s.shape), valid)
+    err2 = np.sum((np.asarray(env.goal_mask) * np.asarray(s - goal)) ** 2, -1)
+    held = np.array([float(V(b)) - float(V(a)) for a, b in zip(s, s_tp1)]) + 0.1 * env.dt * err2 <= 0
+    assert held[:5].all() and not held[5:].any()  # V near zero at the goal, larger further out
+    assert float(m["lyapunov/decrease_rate"]) == pytest.approx(4 / 6)  # of the 6 valid ones
+    assert float(loss) > 0
+
+
 def test_replay_ring_buffer():
     r = replay_init(4, 2)
     r = replay_add(r, jnp.arange(6.0).reshape(3, 2), jnp.arange(3.0))
