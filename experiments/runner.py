@@ -88,7 +88,7 @@ class Run:
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
         if self.cert_source is not None and self.trainer.parts.guarded:
             self.guard = "backup" if self.cert_source == "model" else "probes"
-            what = (f"the env's backup policy simulated for {self.label_horizon} steps"
+            what = (f"the env's backup policy simulated for {self.trainer.parts.certs.backup_horizon} steps"
                     if self.guard == "backup" else
                     f"the labels' probes held for {config.guard_horizon} steps through the env's step"
                     + (", the proposal checked first" if config.proposal_first else ""))

@@ -157,6 +157,7 @@ class Certificates(NamedTuple):
     sample_batch: Callable[..., tuple[Array, Array]]  # (key, bufs, visited=True) -> (states, g)
     certified: Callable[[Any, Replay], Array]  # (barrier params, replay) -> certified fraction
     label_horizon: int  # backup steps behind each label: config's floor or `backup_horizon`
+    backup_horizon: int  # the backup's own time to its closest approach (`backup_horizon`), >= 1
 
 
 def _probe_actions(m: int) -> Array:
@@ -250,7 +251,8 @@ def make_certificates(env, config) -> Certificates:
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
     # label_horizon is a floor; the backup's own closest-approach time extends it (section 4 of
     # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.
-    horizon = max(config.label_horizon, backup_horizon(env))
+    t_closest = max(1, backup_horizon(env))
+    horizon = max(config.label_horizon, t_closest)
 
     def init(key):
         kb, kl = jax.random.split(key)
@@ -398,7 +400,7 @@ def make_certificates(env, config) -> Certificates:
 
     return Certificates(
         init, barrier, lyapunov, clearance, labels, barrier_loss, lyapunov_loss,
-        init_buffers, update_buffers, sample_batch, certified, horizon,
+        init_buffers, update_buffers, sample_batch, certified, horizon, t_closest,
     )
 
 

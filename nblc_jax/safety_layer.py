@@ -83,7 +83,7 @@ def make_action_filter(config, env, certs, spec=None, guarded=None):
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
     if guarded is None:
         guarded = uses_backup_guard(config, env, spec)
-    guard = backup_guard(env, certs.label_horizon) if guarded else None
+    guard = backup_guard(env, certs.backup_horizon) if guarded else None
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
@@ -168,14 +168,16 @@ def backup_guard(env, horizon: int):
 
     With s' = integrate(s, a) and r(a) = min(d(s'), min_{k <= H} d(backup^k(s'))), the least
     constraint value d along the step and then H steps of the env's backup policy (H the
-    labels' horizon), a is kept where r(a) >= 0, and a' = backup(s) elsewhere. (Checking the
+    backup's own time to its closest approach, `certificates.backup_horizon`: past it d no
+    longer falls along the backup, so a longer simulation checks nothing more), a is kept
+    where r(a) >= 0, and a' = backup(s) elsewhere. (Checking the
     backup's own r as well, to keep a where neither recovers, trained bit-identically on the
     quadrotor and the unicycle at twice the cost.) The learned barrier's condition says where
     its zero level set is invariant; this says, by simulation, whether the backup still has a way out after the
     step, which is what the barrier's labels mean. So a barrier that is wrong near its boundary
     (a step over the level set, a hazard entered between two steps) cannot take the state out
     of the set the backup recovers from: from a state in that set, a' leads into it again (up
-    to the horizon's end; H is at least the backup's own time to its closest approach).
+    to the horizon's end).
     The info's intervened and correction are re-measured against a_nom; guarded is 1.0 where
     the backup replaced the filter's pick.
     """

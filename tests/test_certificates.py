@@ -244,6 +244,31 @@ def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
     np.testing.assert_allclose(short.clearance(states), long.clearance(states), atol=2e-3)
 
 
+def test_the_backup_guard_simulated_to_the_closest_approach_decides_as_a_long_one():
+    """The guard's horizon is the backup's closest-approach time (7 steps on the unicycle, not
+    the labels' floor of 10): on random actions from random clear states it replaces exactly
+    the actions a 100-step simulation replaces, and some of them."""
+    from conftest import tiny_config
+    from nblc_jax.filter import unfiltered_info
+    from nblc_jax.safety_layer import backup_guard
+
+    env = Unicycle()
+    certs = make_certificates(env, tiny_config(algo="nblc"))
+    assert certs.backup_horizon == 7 and certs.label_horizon == 10
+    k1, k2 = jax.random.split(jax.random.PRNGKey(3))
+    s = jax.random.uniform(k1, (2048, 4), minval=env.cert_domain[0], maxval=env.cert_domain[1])
+    a = jax.random.uniform(k2, (2048, 2), minval=-1.0, maxval=1.0)
+    clear = np.asarray(jax.vmap(env.constraint)(s)) > 0
+
+    def replaced(horizon):
+        guard = backup_guard(env, horizon)
+        return np.asarray(jax.vmap(lambda s, a: guard(s, a, a, unfiltered_info())[1]["guarded"])(s, a))[clear]
+
+    short, long = replaced(certs.backup_horizon), replaced(100)
+    np.testing.assert_array_equal(short, long)
+    assert 0 < short.sum() < short.size
+
+
 def test_standardised_features_have_unit_scale_over_the_domain_whatever_the_units():
     """Features in metres over an arena of 1000 (tanh units would start saturated) and a
     constant feature: over the domain the first two come out at mean 0 and std 1, the constant
