@@ -83,7 +83,8 @@ def test_lyapunov_decrease_rate_counts_the_transitions_that_meet_eq6(certs):
     valid = jnp.array([1, 1, 1, 1, 0, 1, 1, 0], jnp.float32)
     loss, m = c.lyapunov_loss(params[LYAPUNOV], s, s_tp1, jnp.broadcast_to(goal, s.shape), valid)
     err2 = np.sum((np.asarray(env.goal_mask) * np.asarray(s - goal)) ** 2, -1)
-    held = np.array([float(V(b)) - float(V(a)) for a, b in zip(s, s_tp1)]) + 0.1 * env.dt * err2 <= 0
+    lyap_c = __import__("conftest").tiny_config(algo="nblc").lyap_c  # the fixture's config
+    held = np.array([float(V(b)) - float(V(a)) for a, b in zip(s, s_tp1)]) + lyap_c * env.dt * err2 <= 0
     assert held[:5].all() and not held[5:].any()  # V near zero at the goal, larger further out
     assert float(m["lyapunov/decrease_rate"]) == pytest.approx(4 / 6)  # of the 6 valid ones
     assert float(loss) > 0
