@@ -4,25 +4,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tiny_config
 
 from envs.unicycle import Unicycle
 from nblc_jax.certificates import make_certificates, replay_add, replay_init, replay_sample
 from nblc_jax.param_keys import BARRIER, LYAPUNOV
 
+CONFIG = tiny_config(algo="nblc")  # the `certs` fixture's
+
 
 @pytest.fixture(scope="module")
 def certs(request):
-    from conftest import tiny_config
-
     env = Unicycle()
-    c = make_certificates(env, tiny_config(algo="nblc"))
+    c = make_certificates(env, CONFIG)
     return env, c, c.init(jax.random.PRNGKey(0))
 
 
 @pytest.mark.parametrize("seed", range(3))
 def test_lyapunov_is_zero_on_the_goal_set_and_positive_off_it(certs, seed):
     env, c, _ = certs
-    params = make_certificates(env, __import__("conftest").tiny_config(algo="nblc")).init(jax.random.PRNGKey(seed))
+    params = make_certificates(env, CONFIG).init(jax.random.PRNGKey(seed))
     goal = jnp.array([2.4, 2.6, 0.0, 0.0])
     V = c.lyapunov(params[LYAPUNOV], goal)
     for theta, speed in ((-2.0, 0.0), (0.0, 1.5), (1.3, -0.7)):  # heading, speed free at the goal
@@ -83,8 +84,7 @@ def test_lyapunov_decrease_rate_counts_the_transitions_that_meet_eq6(certs):
     valid = jnp.array([1, 1, 1, 1, 0, 1, 1, 0], jnp.float32)
     loss, m = c.lyapunov_loss(params[LYAPUNOV], s, s_tp1, jnp.broadcast_to(goal, s.shape), valid)
     err2 = np.sum((np.asarray(env.goal_mask) * np.asarray(s - goal)) ** 2, -1)
-    lyap_c = __import__("conftest").tiny_config(algo="nblc").lyap_c  # the fixture's config
-    held = np.array([float(V(b)) - float(V(a)) for a, b in zip(s, s_tp1)]) + lyap_c * env.dt * err2 <= 0
+    held = np.array([float(V(b)) - float(V(a)) for a, b in zip(s, s_tp1)]) + CONFIG.lyap_c * env.dt * err2 <= 0
     assert held[:5].all() and not held[5:].any()  # V near zero at the goal, larger further out
     assert float(m["lyapunov/decrease_rate"]) == pytest.approx(4 / 6)  # of the 6 valid ones
     assert float(loss) > 0
@@ -122,7 +122,6 @@ def test_buffers_are_labelled_on_entry(certs):
 def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     """lyap_on = 0 must give the filter without V (the branch that skips evaluating V), and
     lyap_on = 1 the filter with it, under jit with lyap_on traced (a real lax.cond)."""
-    from conftest import tiny_config
     from nblc_jax.filter import cbf_project, clf_project
     from nblc_jax.safety_layer import make_action_filter
 
@@ -183,7 +182,6 @@ def test_a_dead_barrier_is_drawn_again_after_the_warm_start():
     has used all its redraws, and the count is in the totals. Before that, the warm start
     (cert_warm_start = W) put the states of W steps of random actions from the E reset states
     into the visited buffer, each labelled by the model as it entered."""
-    from conftest import tiny_config
     from nblc_jax.certificates import DEAD_BELOW
     from nblc_jax.trainer import MAX_REDRAWS, SEED_AXES, make_trainer
 
@@ -233,8 +231,6 @@ def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
     assert 9 <= backup_horizon(_BrakingMass()) <= 10
     # On the unicycle, labels that follow the backup for the derived horizon H agree with labels
     # that follow it for the whole 100 simulated steps.
-    from conftest import tiny_config
-
     env = Unicycle()
     H = backup_horizon(env)
     assert 0 < H < 100
@@ -245,16 +241,14 @@ def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
     np.testing.assert_allclose(short.clearance(states), long.clearance(states), atol=2e-3)
 
 
-def test_the_backup_guard_simulated_to_the_closest_approach_decides_as_a_long_one():
+def test_the_backup_guard_simulated_to_the_closest_approach_decides_as_a_long_one(certs):
     """The guard's horizon is the backup's closest-approach time (7 steps on the unicycle, not
     the labels' floor of 10): on random actions from random clear states it replaces exactly
     the actions a 100-step simulation replaces, and some of them."""
-    from conftest import tiny_config
     from nblc_jax.filter import unfiltered_info
     from nblc_jax.safety_layer import backup_guard
 
-    env = Unicycle()
-    certs = make_certificates(env, tiny_config(algo="nblc"))
+    env, certs, _ = certs
     assert certs.backup_horizon == 7 and certs.label_horizon == 10
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     s = jax.random.uniform(k1, (2048, 4), minval=env.cert_domain[0], maxval=env.cert_domain[1])
