@@ -105,21 +105,23 @@ def probe_rollouts(step, observe, x, probes: Array, horizon: int, policy=None,
     `hits` is None unless `track_hits`, which costs a select over the whole state per step.
     """
     def run(action):
-        def body(carry, _):
-            state, hit, over, t, hit_state = carry
+        # All `horizon` steps in one loop, the first too (its observation kept in the carry):
+        # every copy of the env's step in a program is compiled again.
+        def body(carry, i):
+            state, hit, over, t, hit_state, first_obs = carry
             state = step(state, action(state))
             new_hit = (state_cost(state) > 0) & ~over & ~hit
             if track_hits:
                 hit_state = jax.tree.map(lambda a, b: jnp.where(new_hit, a, b), state, hit_state)
             t = t + (~(hit | new_hit) & ~over).astype(jnp.int32)
             over = over | (state.done > 0)
-            return (state, hit | new_hit, over, t, hit_state), None
+            first_obs = jnp.where(i == 0, observe(state), first_obs)
+            return (state, hit | new_hit, over, t, hit_state, first_obs), None
 
-        first = step(x, action(x))
-        hit0 = state_cost(first) > 0
-        carry = (first, hit0, first.done > 0, (~hit0).astype(jnp.int32), first if track_hits else None)
-        (end, hit, _, t, hits), _ = jax.lax.scan(body, carry, None, length=horizon - 1)
-        return ProbeOutcome(observe(first), 1.0 - hit.astype(jnp.float32), end, hits,
+        no = jnp.zeros((), bool)
+        carry = (x, no, no, jnp.zeros((), jnp.int32), x if track_hits else None, jnp.zeros_like(observe(x)))
+        (end, hit, _, t, hits, first_obs), _ = jax.lax.scan(body, carry, jnp.arange(horizon))
+        return ProbeOutcome(first_obs, 1.0 - hit.astype(jnp.float32), end, hits,
                             jnp.where(hit, t, horizon))
 
     out = jax.vmap(lambda a: run(lambda _: a))(probes)
@@ -318,26 +320,27 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
             "unsafe_next": jnp.zeros_like(safe), "unsafe": 1.0 - safe, "safe": safe,
         }
 
-    def explore_rows(key, ends, policy):
+    def explore_states(key, ends):
         """For each row, the end state of one of its probes (drawn at random). This reaches H
         steps beyond the visited states, where a barrier learned from visits alone has no
         evidence."""
         k = jax.tree.leaves(ends)[0].shape[0]
         j = jax.random.randint(key, (k,), 0, J)
-        return unvisited_rows(jax.tree.map(lambda v: v[jnp.arange(k), j], ends), policy)
+        return jax.tree.map(lambda v: v[jnp.arange(k), j], ends)
 
-    def frontier_rows(key, flat, k, policy):
+    def frontier_states(key, flat, k):
         """Where the filter changed the proposal: the state the proposal leads to, one simulated
         step from x_t (never executed), up to k of them (random among the changed). The filter's
         refusals are where a wrong barrier walls the policy in; labelling the refused successor
-        shows the barrier what lies there without going there. Returns (rows, mask (k,))."""
+        shows the barrier what lies there without going there. Returns (states, whether each
+        arrived without a cost (k,), mask (k,))."""
         changed = jnp.any(jnp.abs(flat["a_exec"] - flat["a_nom"]) > 1e-6, axis=-1)
         score = changed + 0.5 * jax.random.uniform(key, changed.shape)
         _, idx = jax.lax.top_k(score, k)
         x = jax.tree.map(lambda v: v[idx], flat["env_state"])
         x_next = jax.vmap(env.step)(x, flat["a_nom"][idx])
         arrived_safe = (state_cost(x_next) <= 0).astype(jnp.float32)
-        return unvisited_rows(x_next, policy, arrived_safe), changed[idx].astype(jnp.float32)
+        return x_next, arrived_safe, changed[idx].astype(jnp.float32)
 
     def probe_hit_rows(key, groups, k, policy):
         """Up to k of the states where a probe first met a cost (random among them), as unsafe
@@ -389,16 +392,25 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
                 "safe": safe,
             }, ends, (hits, 1.0 - escapes_j)
 
-        danger_rows, _, danger_hits = rows(danger_idx)
-        any_rows, ends, any_hits = rows(any_idx)
+        # both draws' probes in one vmap: each copy of the env's step in it is compiled again
+        both_rows, both_ends, both_hits = rows(jnp.concatenate([danger_idx, any_idx]))
+        first, second = (lambda v: v[:n_new]), (lambda v: v[n_new:])
+        danger_rows, danger_hits = jax.tree.map(first, (both_rows, both_hits))
+        any_rows, ends, any_hits = jax.tree.map(second, (both_rows, both_ends, both_hits))
         n_explore = max(1, int(EXPLORE_FRACTION * n_new))
-        explored = explore_rows(k_explore, jax.tree.map(lambda v: v[:n_explore], ends), policy)
+        unvisited = explore_states(k_explore, jax.tree.map(lambda v: v[:n_explore], ends))
+        arrived_safe = jnp.ones(n_explore)
+        if config.frontier_probe:  # labelled in the same vmap as the explored states
+            frontier, frontier_safe, changed = frontier_states(k_frontier, flat, n_explore)
+            unvisited = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), unvisited, frontier)
+            arrived_safe = jnp.concatenate([arrived_safe, frontier_safe])
+        labelled = unvisited_rows(unvisited, policy, arrived_safe)
+        explored = jax.tree.map(lambda v: v[:n_explore], labelled)
         danger = transition_replay_add(bufs.danger, danger_rows, flat["danger"][danger_idx])
         any_ = transition_replay_add(bufs.any, any_rows, jnp.ones(n_new))
         any_ = transition_replay_add(any_, explored, jnp.ones(n_explore))
         if config.frontier_probe:
-            frontier, changed = frontier_rows(k_frontier, flat, n_explore, policy)
-            any_ = transition_replay_add(any_, frontier, changed)
+            any_ = transition_replay_add(any_, jax.tree.map(lambda v: v[n_explore:], labelled), changed)
         seen = bufs.unsafe_seen + jnp.sum((flat["cost"] > 0).astype(jnp.float32))
         if guarded:  # the guard keeps executed costs away: the probes' unsafe labels arm h
             seen = seen + jnp.sum(danger_rows["unsafe"] * flat["danger"][danger_idx]) + jnp.sum(
