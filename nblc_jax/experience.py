@@ -394,9 +394,9 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
 
         # both draws' probes in one vmap: each copy of the env's step in it is compiled again
         both_rows, both_ends, both_hits = rows(jnp.concatenate([danger_idx, any_idx]))
-        first, second = (lambda v: v[:n_new]), (lambda v: v[n_new:])
-        danger_rows, danger_hits = jax.tree.map(first, (both_rows, both_hits))
-        any_rows, ends, any_hits = jax.tree.map(second, (both_rows, both_ends, both_hits))
+        head, tail = (lambda v: v[:n_new]), (lambda v: v[n_new:])
+        danger_rows, danger_hits = jax.tree.map(head, (both_rows, both_hits))
+        any_rows, ends, any_hits = jax.tree.map(tail, (both_rows, both_ends, both_hits))
         n_explore = max(1, int(EXPLORE_FRACTION * n_new))
         unvisited = explore_states(k_explore, jax.tree.map(lambda v: v[:n_explore], ends))
         arrived_safe = jnp.ones(n_explore)
