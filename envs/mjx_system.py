@@ -13,9 +13,12 @@ activations, no contacts or other constraints, hence no solver warm start), so n
 and an env's step and its `integrate(s, a)` are one function.
 
 LAPACK: MJX factorises a dense mass matrix with `jax.scipy.linalg.cho_factor`, which lowers to
-`lapack_spotrf_ffi` / `lapack_strsm_ffi` custom calls; batched under vmap these can deadlock the
-XLA CPU thread pool on a 2-core machine. With `<option jacobian="sparse"/>` MJX uses its own
-sparse LDL factorisation, plain JAX ops, so the models must set it (checked here). With no
+`lapack_spotrf_ffi` / `lapack_strsm_ffi` custom calls; batched under vmap these deadlock the
+XLA CPU thread pool of jaxlib 0.10.x when as many run at once as it has threads (2 cores:
+two). `nblc_jax.cpu_linalg` now lowers them without LAPACK in the trainer's programs, which is
+what lets an outside env with a dense mass matrix train; the models here were written before
+that and keep `<option jacobian="sparse"/>` (MJX's own sparse LDL factorisation, plain JAX
+ops; checked here), so their recorded results hold as they are. With no
 constraints the solver adds nothing (its Newton step would call cho_factor too). Of the
 integrators, Euler and RK4 stay LAPACK-free; implicit/implicitfast call cho_factor on the full
 mass matrix whatever the jacobian option.

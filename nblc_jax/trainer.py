@@ -42,6 +42,7 @@ from brax.envs.base import Env
 from jax.sharding import Mesh
 
 from nblc_jax.config import Config
+from nblc_jax.cpu_linalg import use_xla_linalg
 from nblc_jax.metrics import better_evaluation
 from nblc_jax.normalizer import init_stats, update_stats
 from nblc_jax.optimisers import init_opt
@@ -279,6 +280,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     over its "env" axis (data parallelism); vmap seeds with `sharding.seed_vmap(fn, mesh)`,
     giving `SEED_AXES` for TrainState arguments and results.
     """
+    use_xla_linalg()  # before anything is lowered: jaxlib 0.10.x batched LAPACK can deadlock (cpu_linalg)
     parts = build_parts(config, env, mesh)
 
     def bound(stage):
