@@ -13,9 +13,10 @@ open-source builds.
 
 The lowerings used instead are loops in the program itself, with no pool of their own: for
 real matrices of order <= `UNROLLED_MAX`, the recurrences below, unrolled and vectorised over
-the batch (faster than LAPACK's per-matrix calls at the orders physics engines factor); above
-it, XLA's own expanders (the rule JAX registers for every platform). Results change by float
-rounding only. Eigen, QR, SVD and Schur decompositions have no such fallback and stay on LAPACK.
+the batch (faster than LAPACK's per-matrix calls at the hopper's order, 6: docs/performance.md);
+above it, XLA's own expanders (the rule JAX registers for every platform). Results change by
+float rounding only. Eigen, QR, SVD and Schur decompositions have no such fallback and stay on
+LAPACK.
 """
 
 from __future__ import annotations
