@@ -55,3 +55,16 @@ def test_after_use_xla_linalg_a_vmapped_solve_has_no_lapack_call_and_the_same_va
     np.testing.assert_allclose(jax.jit(solve)(a, b), want, rtol=1e-4, atol=1e-5)
     grad = jax.grad(lambda a: solve(a, b).sum())(a)  # AD is untouched: it acts on the primitives
     assert np.all(np.isfinite(grad))
+
+
+
+def test_make_trainer_switches_the_lowering_before_it_builds_anything(monkeypatch):
+    import envs
+    import nblc_jax.trainer as trainer
+    from conftest import tiny_config
+
+    calls, build = [], trainer.build_parts
+    monkeypatch.setattr(trainer, "use_xla_linalg", lambda: calls.append("switched") or ())
+    monkeypatch.setattr(trainer, "build_parts", lambda *args: calls.append("built") or build(*args))
+    trainer.make_trainer(tiny_config(algo="ppo"), envs.make("unicycle"))
+    assert calls == ["switched", "built"]
