@@ -31,6 +31,7 @@ from nblc_jax import multihost, program_cache
 from nblc_jax import sharding
 from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer, CheckpointWriteError
 from nblc_jax.config import Config
+from nblc_jax.cpu_linalg import lapack_only, use_xla_linalg
 from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
@@ -64,6 +65,24 @@ class Diverged(RuntimeError):
 
 def _seed_slice(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
+
+
+def lapack_warning(env, name: str) -> str | None:
+    """Where this jaxlib's batched CPU LAPACK can deadlock (`nblc_jax.cpu_linalg`), what to say
+    about the decompositions in the env's step that have no fallback there; None where there are
+    none, off the CPU, or on a jaxlib that runs them safely."""
+    if jax.default_backend() != "cpu" or not use_xla_linalg():
+        return None
+    try:
+        states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+        found = lapack_only(jax.vmap(env.step), states, jax.ShapeDtypeStruct((2, env.action_size), jnp.float32))
+    except Exception:  # noqa: BLE001 - advice only: a step that cannot be traced fails in the programs
+        return None
+    if not found:
+        return None
+    return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {jax.lib.__version__} runs through "
+            "LAPACK on the CPU, where two such calls at once can deadlock (a hang at 0% CPU); "
+            "jaxlib < 0.10 or >= 0.11.1, or a GPU, avoids it")
 
 
 class Run:
@@ -100,6 +119,9 @@ class Run:
         self.lagrangian = spec.lagrangian
         if self.lagrangian and not config.spec.lagrangian:
             self._log("note: the policy also learns from the cost (a Lagrangian on the episode cost)")
+        warning = lapack_warning(env, str(meta["env"])) if self.main else None
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr, flush=True)
 
     # ------------------------------------------------------------------ io
     def _path(self, name: str) -> str:

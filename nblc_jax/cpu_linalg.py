@@ -16,7 +16,8 @@ real matrices of order <= `UNROLLED_MAX`, the recurrences below, unrolled and ve
 the batch (faster than LAPACK's per-matrix calls at the hopper's order, 6: docs/performance.md);
 above it, XLA's own expanders (the rule JAX registers for every platform). Results change by
 float rounding only. Eigen, QR, SVD and Schur decompositions have no such fallback and stay on
-LAPACK.
+LAPACK: `lapack_only(fn, *args)` names those in a function's program, so that a run can say so
+before it starts (`experiments.runner` checks the env's step).
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ import numpy as np
 UNROLLED_MAX = 16  # the largest order factorised or solved by the unrolled recurrences
 
 _FALLBACKS = ("cholesky_p", "triangular_solve_p", "lu_p", "tridiagonal_solve_p")
+# The linear-algebra primitives that lower to LAPACK on the CPU with no fallback here.
+_LAPACK_ONLY = ("eig_p", "eigh_p", "geqp3_p", "geqrf_p", "hessenberg_p", "householder_product_p",
+                "ormqr_p", "qr_p", "schur_p", "svd_p", "tridiagonal_p")
 
 
 def lapack_fans_out(version: str) -> bool:
@@ -118,3 +122,31 @@ def use_xla_linalg() -> tuple[str, ...]:
         mlir.register_lowering(prim, _rule(generic, small[name]) if name in small else generic, platform="cpu")
         done.append(name)
     return tuple(done)
+
+
+def lapack_only(fn, *args) -> tuple[str, ...]:
+    """The names of the primitives in `fn`'s program at `args` (arrays or ShapeDtypeStructs),
+    sub-programs included (jit, scan, cond, while, custom derivatives), that lower to LAPACK on
+    the CPU with no fallback in this module (`_LAPACK_ONLY`: eigen, QR, SVD, Schur, Hessenberg
+    and tridiagonal reductions), sorted; empty where there are none. Traces `fn`, runs nothing."""
+    from jax._src.lax import linalg
+
+    names = {prim.name for prim in (getattr(linalg, n, None) for n in _LAPACK_ONLY) if prim is not None}
+    found: set[str] = set()
+    seen: set[int] = set()
+
+    def walk(jaxpr) -> None:
+        if id(jaxpr) in seen:
+            return
+        seen.add(id(jaxpr))
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name in names:
+                found.add(eqn.primitive.name)
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    inner = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr holds its Jaxpr
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return tuple(sorted(found))

@@ -68,3 +68,37 @@ def test_make_trainer_switches_the_lowering_before_it_builds_anything(monkeypatc
     monkeypatch.setattr(trainer, "build_parts", lambda *args: calls.append("built") or build(*args))
     trainer.make_trainer(tiny_config(algo="ppo"), envs.make("unicycle"))
     assert calls == ["switched", "built"]
+
+
+def test_lapack_only_names_the_decompositions_without_a_fallback_in_every_sub_program():
+    x = jax.ShapeDtypeStruct((4, 3, 3), jnp.float32)
+    in_scan = lambda a: jax.lax.scan(lambda c, _: (c + jnp.linalg.eigvalsh(a).sum(), None), 0.0, None, length=2)[0]  # noqa: E731
+    in_cond = lambda a: jax.lax.cond(a[0, 0] > 0, lambda: jnp.linalg.svd(a, compute_uv=False).sum(), lambda: 0.0)  # noqa: E731
+    in_jit = jax.jit(lambda a: jnp.linalg.qr(a)[1].sum())
+    in_custom_jvp = jax.custom_jvp(lambda a: jnp.linalg.eigvals(a).real.sum())
+    in_custom_jvp.defjvp(lambda primals, tangents: (in_custom_jvp(*primals), 0.0))
+    both = lambda a: in_scan(a) + in_jit(a)  # noqa: E731
+    found = [cpu_linalg.lapack_only(jax.vmap(f), x) for f in (in_scan, in_cond, in_jit, in_custom_jvp, both)]
+    assert found == [("eigh",), ("svd",), ("qr",), ("eig",), ("eigh", "qr")]
+    cho = lambda a: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a @ a.T + jnp.eye(3)), a[0])  # noqa: E731
+    assert cpu_linalg.lapack_only(jax.vmap(cho), x) == ()  # Cholesky has a fallback
+    assert cpu_linalg.lapack_only(jax.vmap(in_scan), jnp.ones((4, 3, 3))) == ("eigh",)  # arrays too
+
+
+def test_the_runner_warns_of_an_env_step_that_still_calls_lapack():
+    from brax.envs.base import Wrapper
+
+    import envs
+    from experiments.runner import lapack_warning
+
+    class EigenStep(Wrapper):  # the unicycle, an eigen-decomposition in its step
+        def step(self, state, action):
+            nxt = self.env.step(state, action)
+            return nxt.replace(obs=nxt.obs + 0.0 * jnp.linalg.eigvalsh(jnp.outer(nxt.obs, nxt.obs)))
+
+    warning = lapack_warning(EigenStep(envs.make("unicycle")), "pkg.mod:eigen")
+    if cpu_linalg.use_xla_linalg() and jax.default_backend() == "cpu":
+        assert warning.startswith("env pkg.mod:eigen's step calls eigh, which jaxlib") and "deadlock" in warning
+    else:
+        assert warning is None
+    assert lapack_warning(envs.make("unicycle"), "unicycle") is None
