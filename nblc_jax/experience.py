@@ -33,7 +33,9 @@ Labels, from the cost alone, of two kinds:
 Replay. Each stored transition keeps o_t, o_{t+1}, its labels and the one-step look-ahead
 observations o'_j = o(step(x_t, a_j)) of the probes, computed once when it is stored; the losses
 then need no env. Two ring buffers, danger and any, and each gradient step draws half its batch
-from each (class balance).
+from each (class balance). Each rollout stores up to N = min(replay_size, T E) / 32 danger
+transitions and N uniformly drawn ones (plus the explored states of a quarter of those), so
+that the probes' look-aheads cost about 2 J H / 32 env steps per rollout step at any env count.
 
 Loss, masked means over a replayed batch:
 
@@ -285,7 +287,10 @@ def make_experience_certificates(env, config, guarded=None) -> ExperienceCertifi
     eps = config.barrier_eps
     net = BarrierNet(config.cert_hidden, "tanh")
     half = config.cert_batch // 2
-    n_new = max(1, config.replay_size // 32)
+    # Rows labelled per rollout: 1/32 of its transitions, at most replay_size / 32. Each costs
+    # J H env steps of look-ahead, so the labels cost a fixed multiple of the rollout's steps
+    # whatever num_envs (with few envs a fixed count would be most of the iteration).
+    n_new = max(1, min(config.replay_size, config.batch_size) // 32)
     if guarded is None:
         from nblc_jax.safety_layer import uses_backup_guard
 

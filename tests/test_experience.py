@@ -451,3 +451,20 @@ def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
     fb = jax.jit(lambda b, k: xc.update_buffers(b, k, flat, jnp.arange(E), policy=lambda s: -jnp.ones(1)))(
         xc.init_buffers(states.obs), jax.random.PRNGKey(0))
     assert fb.danger.probe_obs.shape[1] == on.danger.probe_obs.shape[1] + 1 and int(fb.danger.size) > 0
+
+
+def test_a_refresh_labels_one_in_32_of_the_rollouts_transitions_at_most_one_in_32_of_the_replay():
+    """The rows a refresh stores (and pays J H look-ahead steps for) follow the rollout's size:
+    N = min(replay_size, T E) / 32 drawn rows, plus a quarter of N explored states."""
+    env = Slider()
+    E = 64
+    x = jnp.stack([jnp.linspace(0.0, 1.0, E), jnp.zeros(E)], -1)
+    states = jax.vmap(lambda s: State(s, env._obs(s), jnp.zeros(()), jnp.zeros(()), {"cost": jnp.zeros(())}, {}))(x)
+    zeros = jnp.zeros(E)
+    flat = {"env_state": states, "s": states.obs, "s_next": states.obs, "a_nom": jnp.zeros((E, 1)),
+            "a_exec": jnp.zeros((E, 1)), "cost": zeros, "safe": zeros, "danger": zeros}
+    for num_envs, replay_size, rows in ((32, 512, 16), (32, 8192, 16), (8, 512, 4), (64, 1024, 32)):
+        config = tiny_config(algo="nblc", num_envs=num_envs, replay_size=replay_size, backup_guard="off")
+        xc = make_experience_certificates(env, config)
+        bufs = xc.update_buffers(xc.init_buffers(states.obs), jax.random.PRNGKey(0), flat, jnp.arange(E))
+        assert int(bufs.any.size) == rows + max(1, rows // 4), (num_envs, replay_size)
