@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import REGISTRY
 from nblc_jax import metrics as M
 from nblc_jax import multihost, program_cache
 from nblc_jax import sharding
@@ -119,7 +120,9 @@ class Run:
         self.lagrangian = spec.lagrangian
         if self.lagrangian and not config.spec.lagrangian:
             self._log("note: the policy also learns from the cost (a Lagrangian on the episode cost)")
-        warning = lapack_warning(env, str(meta["env"])) if self.main else None
+        # the registered tasks' steps hold none (tests/test_cpu_linalg.py): only an outside env is traced
+        outside = str(meta["env"]) not in REGISTRY
+        warning = lapack_warning(env, str(meta["env"])) if self.main and outside else None
         if warning:
             print(f"warning: {warning}", file=sys.stderr, flush=True)
 

@@ -102,3 +102,13 @@ def test_the_runner_warns_of_an_env_step_that_still_calls_lapack():
     else:
         assert warning is None
     assert lapack_warning(envs.make("unicycle"), "unicycle") is None
+
+
+def test_no_registered_task_steps_through_a_decomposition_without_a_fallback():
+    import envs  # so the runner traces only outside envs' steps for its warning
+
+    for name in envs.names():
+        env = envs.make(name)
+        states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+        actions = jax.ShapeDtypeStruct((2, env.action_size), jnp.float32)
+        assert cpu_linalg.lapack_only(jax.vmap(env.step), states, actions) == (), name
