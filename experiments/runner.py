@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import importlib.metadata
 import os
 import sys
 import time
@@ -81,7 +82,7 @@ def lapack_warning(env, name: str) -> str | None:
         return None
     if not found:
         return None
-    return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {jax.lib.__version__} runs through "
+    return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {importlib.metadata.version('jaxlib')} runs through "
             "LAPACK on the CPU, where two such calls at once can deadlock (a hang at 0% CPU); "
             "jaxlib < 0.10 or >= 0.11.1, or a GPU, avoids it")
 
