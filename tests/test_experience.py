@@ -412,6 +412,11 @@ def test_a_lost_state_passes_the_proposal_and_a_cost_only_barrier_brings_the_lag
             assert moved[~lost].any() and (c.lost_passes == "outside" or moved[lost & feasible].any())
 
 
+def _slider_states(env, x):
+    """The slider's env States at x (E, 2), no cost paid."""
+    return jax.vmap(lambda s: State(s, env._obs(s), jnp.zeros(()), jnp.zeros(()), {"cost": jnp.zeros(())}, {}))(x)
+
+
 def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
     """On the slider, sliding toward its unsafe region x > 1.3 with no cost paid yet: with
     `probe_hits` the states where a probe first meets the cost join the danger buffer as unsafe
@@ -421,7 +426,7 @@ def test_probe_hits_and_the_refused_proposal_label_states_no_rollout_reached():
     env = Slider()
     E = 16
     x = jnp.stack([jnp.linspace(0.5, 1.25, E), jnp.full(E, 0.5)], -1)
-    states = jax.vmap(lambda s: State(s, env._obs(s), jnp.zeros(()), jnp.zeros(()), {"cost": jnp.zeros(())}, {}))(x)
+    states = _slider_states(env, x)
     a_nom = jnp.ones((E, 1))
     refused = jnp.arange(E) >= E // 2
     flat = {
@@ -459,7 +464,7 @@ def test_a_refresh_labels_one_in_32_of_the_rollouts_transitions_at_most_one_in_3
     env = Slider()
     E = 64
     x = jnp.stack([jnp.linspace(0.0, 1.0, E), jnp.zeros(E)], -1)
-    states = jax.vmap(lambda s: State(s, env._obs(s), jnp.zeros(()), jnp.zeros(()), {"cost": jnp.zeros(())}, {}))(x)
+    states = _slider_states(env, x)
     zeros = jnp.zeros(E)
     flat = {"env_state": states, "s": states.obs, "s_next": states.obs, "a_nom": jnp.zeros((E, 1)),
             "a_exec": jnp.zeros((E, 1)), "cost": zeros, "safe": zeros, "danger": zeros}
