@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import functools
-import importlib.metadata
 import os
 import sys
 import time
@@ -33,7 +32,7 @@ from nblc_jax import multihost, program_cache
 from nblc_jax import sharding
 from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer, CheckpointWriteError
 from nblc_jax.config import Config
-from nblc_jax.cpu_linalg import lapack_only, use_xla_linalg
+from nblc_jax.cpu_linalg import jaxlib_version, lapack_only, use_xla_linalg
 from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
@@ -82,7 +81,7 @@ def lapack_warning(env, name: str) -> str | None:
         return None
     if not found:
         return None
-    return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {importlib.metadata.version('jaxlib')} runs through "
+    return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {jaxlib_version()} runs through "
             "LAPACK on the CPU, where two such calls at once can deadlock (a hang at 0% CPU); "
             "jaxlib < 0.10 or >= 0.11.1, or a GPU, avoids it")
 

@@ -38,6 +38,14 @@ _LAPACK_ONLY = ("eig_p", "eigh_p", "geqp3_p", "geqrf_p", "hessenberg_p", "househ
                 "ormqr_p", "qr_p", "schur_p", "svd_p", "tridiagonal_p")
 
 
+def jaxlib_version() -> str | None:
+    """The installed jaxlib's version, from its package metadata (None where it has none)."""
+    try:
+        return importlib.metadata.version("jaxlib")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def lapack_fans_out(version: str) -> bool:
     """Whether jaxlib `version` runs a batched LAPACK call as tasks on XLA's CPU pool and waits
     for them (0.10.0 up to 0.11.0)."""
@@ -104,11 +112,8 @@ def use_xla_linalg() -> tuple[str, ...]:
     Cholesky, triangular solve, LU and tridiagonal solve for the CPU without LAPACK (see the
     module docstring); returns the primitives so re-lowered, empty elsewhere. Global and
     idempotent: call it before the programs are lowered."""
-    try:
-        version = importlib.metadata.version("jaxlib")
-    except importlib.metadata.PackageNotFoundError:
-        return ()
-    if not lapack_fans_out(version):
+    version = jaxlib_version()
+    if version is None or not lapack_fans_out(version):
         return ()
     from jax.interpreters import mlir
 
@@ -130,23 +135,18 @@ def lapack_only(fn, *args) -> tuple[str, ...]:
     the CPU with no fallback in this module (`_LAPACK_ONLY`: eigen, QR, SVD, Schur, Hessenberg
     and tridiagonal reductions), sorted; empty where there are none. Traces `fn`, runs nothing."""
     from jax._src.lax import linalg
+    from jax.extend.core import subjaxprs
 
     names = {prim.name for prim in (getattr(linalg, n, None) for n in _LAPACK_ONLY) if prim is not None}
     found: set[str] = set()
-    seen: set[int] = set()
+    seen: set[int] = set()  # a jitted function called twice holds one sub-program twice
 
     def walk(jaxpr) -> None:
-        if id(jaxpr) in seen:
-            return
-        seen.add(id(jaxpr))
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name in names:
-                found.add(eqn.primitive.name)
-            for value in eqn.params.values():
-                for sub in value if isinstance(value, (tuple, list)) else (value,):
-                    inner = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr holds its Jaxpr
-                    if hasattr(inner, "eqns"):
-                        walk(inner)
+        if id(jaxpr) not in seen:
+            seen.add(id(jaxpr))
+            found.update(eqn.primitive.name for eqn in jaxpr.eqns if eqn.primitive.name in names)
+            for sub in subjaxprs(jaxpr):
+                walk(sub)
 
     walk(jax.make_jaxpr(fn)(*args).jaxpr)
     return tuple(sorted(found))
