@@ -37,7 +37,7 @@ from nblc_jax.experience import cert_source
 from nblc_jax.protocol import reports_goal
 from nblc_jax.rollout import EVAL_KEYS
 from nblc_jax.train_state import first_non_finite
-from nblc_jax.trainer import EVAL_STREAM, SEED_AXES, effective_spec, make_trainer
+from nblc_jax.trainer import EVAL_STREAM, MAX_REDRAWS, SEED_AXES, effective_spec, make_trainer
 from nblc_jax.xla_options import compiler_options, jit
 
 from experiments.run import process_age, write_json
@@ -84,6 +84,19 @@ def lapack_warning(env, name: str) -> str | None:
     return (f"env {name}'s step calls {', '.join(found)}, which jaxlib {jaxlib_version()} runs through "
             "LAPACK on the CPU, where two such calls at once can deadlock (a hang at 0% CPU); "
             "jaxlib < 0.10 or >= 0.11.1, or a GPU, avoids it")
+
+
+def dead_barrier_warning(redraws, env_name: str) -> str | None:
+    """What to say about the seeds whose pretrained barrier came out dead and was drawn again the
+    most times allowed (`trainer.MAX_REDRAWS`): the draw kept, the one that certifies most, may
+    be dead too. None where no seed used them all."""
+    used = [i for i, r in enumerate(np.asarray(redraws).reshape(-1)) if int(r) >= MAX_REDRAWS]
+    if not used:
+        return None
+    return (f"seed{'s' if len(used) > 1 else ''} {', '.join(map(str, used))}: the pretrained barrier came out "
+            f"dead and was drawn again {MAX_REDRAWS} times, the most allowed; the draw kept may still be dead "
+            f"(its filter would brake almost everywhere): check with python -m experiments.certcheck "
+            f"--env={env_name}")
 
 
 class Run:
@@ -361,6 +374,11 @@ class Run:
             elif resume:  # killed before its first checkpoint was complete: nothing to resume
                 self._log(f"resuming {self.out}: no complete checkpoint yet, starting from the beginning")
             if start_index == 0:
+                # to_host is a collective: every process reads the redraws, process 0 tells
+                warning = (dead_barrier_warning(multihost.to_host(ts.totals.barrier_redraws), self.meta["env"])
+                           if self.cert_source == "model" else None)
+                if warning and self.main:
+                    print(f"warning: {warning}", file=sys.stderr, flush=True)
                 self._truncate_rows(-1)
                 ts, m = self._chunk(ts, train=False)
                 self._check_finite(m, 0)

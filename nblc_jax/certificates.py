@@ -2,7 +2,8 @@
 
 Both see the env's state vector s (n,) through smooth features: `barrier_features(s)` for h
 (per-object rows (K, d) give a soft-min over K copies of one small network), `cert_features(s)`
-for V; both default to s itself. The barrier's features are standardised over the certificate
+for V. V's default to s itself; h's to (cert_features(s), d(s), the rate of d at a = 0), d the
+env's constraint (`barrier_inputs`). The barrier's features are standardised over the certificate
 domain (`standardised`), so that no env needs to scale them by hand.
 
 Barrier:   h(s) = MLP_theta(F_b(s)), or -tau logsumexp_k(-MLP_theta(F_b(s)_k) / tau);  safe set h > 0.
@@ -191,6 +192,31 @@ def standardised(features: Callable[[Array], Array], low: Array, high: Array,
     return lambda s: (features(s) - mu) / sigma
 
 
+def barrier_inputs(env, motion: dict, features: Callable[[Array], Array]) -> Callable[[Array], Array]:
+    """What the barrier network sees of s, before `standardised`: the env's `barrier_features(s)`
+    where it has them, else (features(s), d(s), d_dot_0(s)) (d + 2,), with d the env's constraint
+    and d_dot_0 its rate along the motion with a = 0 (`condition_in_action`: grad d . f(s, 0), or
+    (d(s') - d(s)) / dt through the env's step).
+
+    The constraint is what the labels measure clearance from, so a network given it need not
+    rebuild the hazards' shape from the raw state within its pretraining; its drift rate is the
+    first term of a high-order barrier (relative degree 2), toward which the labels' braking
+    distance bends h. A plain MLP of the raw state of an env with five spherical hazards came out
+    dead on 5 of 5 seeds, after every redraw; with these two inputs on none (docs/method.md,
+    section 4).
+    """
+    pieces = EnvProtocol.of(env)
+    if pieces.barrier_features is not None:
+        return pieces.barrier_features
+    zero = jnp.zeros(env.action_size)
+
+    def inputs(s):
+        d, rate = condition_in_action(env.constraint, motion["dynamics"], s, 0.0, motion["step"], motion["dt"])
+        return jnp.concatenate([features(s), jnp.stack([d, rate(zero)])])
+
+    return inputs
+
+
 @functools.lru_cache(maxsize=16)  # per env object: a trainer, its checks and its tests share it
 def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_MAX_STEPS,
                    tol: float = 1e-3) -> int:
@@ -245,10 +271,10 @@ def make_certificates(env, config) -> Certificates:
     buffer, safe_margin = config.barrier_buffer, config.barrier_safe_margin
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
-    b_features = standardised(pieces.barrier_features or features, domain_low, domain_high)
     probes = _probe_actions(m)
     motion = motion_model(env, kind=config.motion)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
+    b_features = standardised(barrier_inputs(env, motion, features), domain_low, domain_high)
     # label_horizon is a floor; the backup's own closest-approach time extends it (section 4 of
     # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.
     t_closest = max(1, backup_horizon(env))

@@ -159,20 +159,47 @@ def test_the_filter_leaves_v_out_during_its_warm_up(certs, algo):
     assert moved > 0  # the Lyapunov term does change some actions once it is on
 
 
-def test_pretrained_barrier_certifies_the_clear_states():
+@pytest.mark.parametrize("features", ["own", "none"])
+def test_pretrained_barrier_certifies_the_clear_states(features):
     """The trainer's barrier pretraining (through `experiments.certcheck.check`, which runs a
     run's init), for the seed whose barrier stayed negative everywhere when the unicycle's
     barrier features were in metres (seed 1 of --seed=10): after it, h > 0 on most states
-    labelled safe and on almost none labelled unsafe."""
+    labelled safe and on almost none labelled unsafe. Also with the env's barrier features
+    hidden, as an env that has none: on the raw state every seed's barrier came out dead
+    (certified 0.01-0.04 after 3 redraws); the default inputs (`barrier_inputs`) keep it alive."""
     import envs
     from experiments.certcheck import check
     from nblc_jax.config import Config
 
     env = envs.make("unicycle")
+    if features == "none":
+        env.barrier_features = None
     config = Config.from_dict({**envs.default_overrides("unicycle"), "algo": "nblc"})
     (row,) = check(env, config, jax.random.split(jax.random.PRNGKey(10), 10)[1:2], 2048)
     assert row["certified"] > 0.9
     assert row["false_safe"] < 0.05
+    assert row["redraws"] == 0
+
+
+def test_barrier_inputs_without_features_are_the_state_the_constraint_and_its_drift_rate():
+    """An env without `barrier_features`: h sees (cert_features(s), d(s), grad d(s) . f(s, 0));
+    through the discrete motion, the rate is (d(s') - d(s)) / dt with s' = integrate(s, 0). An
+    env with them: its own, unchanged."""
+    from nblc_jax.certificates import barrier_inputs
+    from nblc_jax.safety_layer import motion_model
+
+    env = Unicycle()
+    s = jnp.array([0.3, -1.1, 0.7, 1.2])
+    assert barrier_inputs(env, motion_model(env), env.cert_features) == env.barrier_features
+    env.barrier_features = None
+    zero = jnp.zeros(2)
+    d, rate = jax.jvp(env.constraint, (s,), (env.dynamics(s, zero),))
+    out = np.asarray(barrier_inputs(env, motion_model(env), env.cert_features)(s))
+    np.testing.assert_allclose(out, np.concatenate([env.cert_features(s), [d, rate]]), rtol=1e-5)
+    discrete = np.asarray(barrier_inputs(env, motion_model(env, kind="discrete"), env.cert_features)(s))
+    rate_dt = (env.constraint(env.integrate(s, zero)) - d) / env.dt
+    np.testing.assert_allclose(discrete[-1], rate_dt, rtol=1e-5)
+    assert abs(float(rate)) > 0.1  # moving at 1.2 m/s: the rate is not trivially 0
 
 
 def test_a_dead_barrier_is_drawn_again_after_the_warm_start():
@@ -205,6 +232,18 @@ def test_a_dead_barrier_is_drawn_again_after_the_warm_start():
     assert np.all((redraws > 0) == (first_certified < DEAD_BELOW))  # redrawn exactly when dead
     assert redraws.sum() > 0 and np.all(redraws <= MAX_REDRAWS)
     assert np.all((certified >= DEAD_BELOW) | (redraws == MAX_REDRAWS))
+
+
+def test_the_run_warns_of_the_seeds_that_used_every_redraw():
+    """The CLI's line for seeds whose barrier was drawn again MAX_REDRAWS times (the draw kept
+    may be dead), naming them and the check to run; nothing where none was."""
+    from experiments.runner import dead_barrier_warning
+    from nblc_jax.trainer import MAX_REDRAWS
+
+    assert dead_barrier_warning(np.array([0, 1, MAX_REDRAWS - 1]), "unicycle") is None
+    warning = dead_barrier_warning(np.array([0, MAX_REDRAWS, 2, MAX_REDRAWS]), "pkg.mod:Env")
+    assert warning.startswith("seeds 1, 3: ") and warning.endswith("certcheck --env=pkg.mod:Env")
+    assert dead_barrier_warning(np.array([MAX_REDRAWS]), "x").startswith("seed 0: ")
 
 
 class _BrakingMass:

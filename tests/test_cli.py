@@ -352,7 +352,8 @@ def test_a_full_disk_stops_in_one_line_and_loses_nothing(finished_run, tmp_path)
     res = subprocess.run([sys.executable, "-m", "experiments.run", "--env=unicycle", "--algo=nblc", "--seeds=2",
                           f"--out={out}", *TINY], cwd=ROOT, capture_output=True, text=True, timeout=600,
                          preexec_fn=small_files, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    lines = res.stderr.strip().splitlines()
+    # warnings (this tiny run's 20-step pretraining leaves its barriers dead) are not the error
+    lines = [line for line in res.stderr.strip().splitlines() if not line.startswith("warning: ")]
     assert res.returncode == 1 and len(lines) == 1, res.stderr[-2000:]
     assert lines[0].startswith("error: cannot write the run's files: cannot write checkpoint 1") and \
         "File too large" in lines[0] and f"--resume {out}" in lines[0], lines
