@@ -34,7 +34,7 @@ from nblc_jax.checkpoint import CheckpointMismatch, Checkpointer, CheckpointWrit
 from nblc_jax.config import Config
 from nblc_jax.cpu_linalg import jaxlib_version, lapack_only, use_xla_linalg
 from nblc_jax.experience import cert_source
-from nblc_jax.protocol import reports_goal
+from nblc_jax.protocol import EnvProtocol, reports_goal
 from nblc_jax.rollout import EVAL_KEYS
 from nblc_jax.train_state import first_non_finite
 from nblc_jax.trainer import EVAL_STREAM, MAX_REDRAWS, SEED_AXES, effective_spec, make_trainer
@@ -45,6 +45,10 @@ from experiments.run import process_age, write_json
 CERT_SOURCE_NOTE = {
     "model": "labelled by the env's model (constraint, backup policy), pretrained before the first step",
     "experience": "learned from experience (cost signal only), enforced through the env's own step",
+    # the model without a backup policy: the labels cannot see a stopping distance
+    "model, no backup": ("labelled by the env's constraint alone (it has no backup_action: no stopping distance "
+                         "in the labels, no guard after the filter; expect violations near the hazards), "
+                         "pretrained before the first step"),
 }
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
@@ -116,7 +120,10 @@ class Run:
         if self.cert_source is not None:
             parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
-            self._log(f"barrier: {CERT_SOURCE_NOTE[self.cert_source]}; labels over {self.label_horizon} steps")
+            note, over = self.cert_source, f"; labels over {self.label_horizon} steps"
+            if note == "model" and EnvProtocol.of(env).backup_action is None:
+                note, over = "model, no backup", ""  # a label is then the constraint at the state itself
+            self._log(f"barrier: {CERT_SOURCE_NOTE[note]}{over}")
         spec = effective_spec(config, env)  # the components this env gets
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
         if self.cert_source is not None and self.trainer.parts.guarded:

@@ -246,6 +246,19 @@ def test_the_run_warns_of_the_seeds_that_used_every_redraw():
     assert dead_barrier_warning(np.array([MAX_REDRAWS]), "x").startswith("seed 0: ")
 
 
+def test_the_run_says_when_the_labels_have_no_backup(tmp_path, capsys):
+    """An env with the model's pieces but no backup_action: the run's first line says the labels
+    are the constraint alone (no stopping distance, no guard), and names no label horizon."""
+    from envs.outside import Spheres3D
+    from experiments.runner import Run
+
+    env = Spheres3D()
+    env.backup_action = None
+    Run(env, tiny_config(algo="nblc"), {"out": str(tmp_path), "seeds": 1, "env": "envs.outside:Spheres3D", "seed": 0})
+    out = capsys.readouterr().out
+    assert "labelled by the env's constraint alone (it has no backup_action" in out and "labels over" not in out, out
+
+
 class _BrakingMass:
     """x' = v, v' = a, braking at 1 m/s^2 (dt 0.1) toward a wall at x = 5: from |v| <= 1 the
     backup stops within 10 steps, after which the clearance 5 - x stops falling."""
