@@ -106,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = check(env, config, keys, args.test_states)
     horizon = make_certificates(env, config).label_horizon
     print(f"{args.env} / {args.algo}: barrier after {config.cert_pretrain_steps} pretraining steps, "
-          f"labels over {horizon} backup steps, {args.test_states} test states")
+          f"labels over {horizon} steps, {args.test_states} test states")
     for i, r in enumerate(rows):
         flag = "  DEAD" if r["certified"] < DEAD_BELOW else ""
         print(f"seed {i}: certified {r['certified']:.3f}  false_safe {r['false_safe']:.3f}  "

@@ -45,10 +45,9 @@ from experiments.run import process_age, write_json
 CERT_SOURCE_NOTE = {
     "model": "labelled by the env's model (constraint, backup policy), pretrained before the first step",
     "experience": "learned from experience (cost signal only), enforced through the env's own step",
-    # the model without a backup policy: the labels cannot see a stopping distance
-    "model, no backup": ("labelled by the env's constraint alone (it has no backup_action: no stopping distance "
-                         "in the labels, no guard after the filter; expect violations near the hazards), "
-                         "pretrained before the first step"),
+    # the model without a backup policy (certificates.make_certificates: held probe actions instead)
+    "model, no backup": ("labelled by the env's model (constraint, and in place of the backup_action it lacks "
+                         "the best box corner held; no guard after the filter), pretrained before the first step"),
 }
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
@@ -120,10 +119,10 @@ class Run:
         if self.cert_source is not None:
             parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
-            note, over = self.cert_source, f"; labels over {self.label_horizon} steps"
+            note = self.cert_source
             if note == "model" and EnvProtocol.of(env).backup_action is None:
-                note, over = "model, no backup", ""  # a label is then the constraint at the state itself
-            self._log(f"barrier: {CERT_SOURCE_NOTE[note]}{over}")
+                note = "model, no backup"
+            self._log(f"barrier: {CERT_SOURCE_NOTE[note]}; labels over {self.label_horizon} steps")
         spec = effective_spec(config, env)  # the components this env gets
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
         if self.cert_source is not None and self.trainer.parts.guarded:

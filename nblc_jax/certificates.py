@@ -21,7 +21,8 @@ Labels. The clearance label of a state is computed with the env's own model:
 i.e. how close to a hazard the system can be forced if the filter reacts `label_delay` steps late
 and then falls back to its safe-by-construction backup (braking, for a car), with
 H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its closest approach.
-Without a backup policy, g(s) is the constraint itself. "unsafe" is g < buffer and "safe" is g >= buffer +
+Without a backup policy the best of the probe actions held for the H steps stands in for it
+(max over the box corners and a = 0, each held constant). "unsafe" is g < buffer and "safe" is g >= buffer +
 safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
 Labels are computed once, when a state enters a buffer, not in every gradient step.
 
@@ -272,6 +273,7 @@ def make_certificates(env, config) -> Certificates:
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
     probes = _probe_actions(m)
+    held_probes = jnp.concatenate([probes, jnp.zeros((1, m))]) if m <= 3 else probes  # with a = 0
     motion = motion_model(env, kind=config.motion)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
     b_features = standardised(barrier_inputs(env, motion, features), domain_low, domain_high)
@@ -304,21 +306,23 @@ def make_certificates(env, config) -> Certificates:
 
     # ------------------------------------------------------------------ labels
     def clearance_one(s):
-        if backup is None:
-            return env.constraint(s)
+        def rollout(s, policy, steps):
+            def body(s, _):
+                s = env.integrate(s, policy(s))
+                return s, env.constraint(s)
+
+            return jax.lax.scan(body, s, None, length=steps)
+
+        def recovery(s1):
+            if backup is not None:
+                return jnp.min(rollout(s1, backup, horizon)[1])
+            # No backup policy: the best of the held probe actions (and rest) stands in for one.
+            held = lambda b: jnp.min(rollout(s1, lambda _: b, horizon)[1])  # noqa: E731
+            return jnp.max(jax.vmap(held)(held_probes))
 
         def after_probe(a):
-            def probe_step(s, _):
-                s = env.integrate(s, a)
-                return s, env.constraint(s)
-
-            def backup_step(s, _):
-                s = env.integrate(s, backup(s))
-                return s, env.constraint(s)
-
-            s1, g1 = jax.lax.scan(probe_step, s, None, length=config.label_delay)
-            _, g2 = jax.lax.scan(backup_step, s1, None, length=horizon)
-            return jnp.minimum(jnp.min(g1, initial=jnp.inf), jnp.min(g2))
+            s1, g1 = rollout(s, lambda _: a, config.label_delay)
+            return jnp.minimum(jnp.min(g1, initial=jnp.inf), recovery(s1))
 
         return jnp.minimum(env.constraint(s), jnp.min(jax.vmap(after_probe)(probes)))
 

@@ -247,8 +247,8 @@ def test_the_run_warns_of_the_seeds_that_used_every_redraw():
 
 
 def test_the_run_says_when_the_labels_have_no_backup(tmp_path, capsys):
-    """An env with the model's pieces but no backup_action: the run's first line says the labels
-    are the constraint alone (no stopping distance, no guard), and names no label horizon."""
+    """An env with the model's pieces but no backup_action: the run's first line says what
+    stands in for it in the labels, and that no guard follows the filter."""
     from envs.outside import Spheres3D
     from experiments.runner import Run
 
@@ -256,7 +256,7 @@ def test_the_run_says_when_the_labels_have_no_backup(tmp_path, capsys):
     env.backup_action = None
     Run(env, tiny_config(algo="nblc"), {"out": str(tmp_path), "seeds": 1, "env": "envs.outside:Spheres3D", "seed": 0})
     out = capsys.readouterr().out
-    assert "labelled by the env's constraint alone (it has no backup_action" in out and "labels over" not in out, out
+    assert "in place of the backup_action it lacks the best box corner held; no guard" in out, out
 
 
 class _BrakingMass:
@@ -291,6 +291,38 @@ def test_the_label_horizon_is_the_backups_time_to_its_closest_approach():
     long = make_certificates(env, tiny_config(algo="nblc", label_horizon=100))
     assert short.label_horizon == H and long.label_horizon == 100
     np.testing.assert_allclose(short.clearance(states), long.clearance(states), atol=2e-3)
+
+
+def test_without_a_backup_the_labels_hold_the_best_probe_action():
+    """No backup_action: each label takes, after the label_delay steps of every corner action,
+    the best of the corners and a = 0 held for H steps, so a state moving toward the wall has
+    a stopping distance in its label (below d), where the constraint alone would have none."""
+
+    class NoBackup(_BrakingMass):
+        backup_action = None
+        state_size, action_size = 2, 1
+
+    env = NoBackup()
+    certs = make_certificates(env, tiny_config(algo="nblc", label_horizon=20))
+    states = jnp.array([[0.0, 1.0], [0.0, -1.0], [0.3, 0.0]])  # toward the wall, away, at rest
+
+    def by_hand(s):
+        def least(x, a, steps):
+            d = []
+            for _ in range(steps):
+                x = env.integrate(x, jnp.array([a]))
+                d.append(float(env.constraint(x)))
+            return x, min(d)
+
+        worst = []
+        for a in (-1.0, 1.0):
+            x1, d1 = least(s, a, 1)
+            worst.append(min(d1, max(least(x1, b, 20)[1] for b in (-1.0, 1.0, 0.0))))
+        return min(float(env.constraint(s)), *worst)
+
+    labels = np.asarray(certs.clearance(states))
+    np.testing.assert_allclose(labels, [by_hand(s) for s in states], rtol=1e-5)
+    assert labels[0] < 5.0 - 0.5  # 1 m/s toward the wall: over half a metre to stop
 
 
 def test_the_backup_guard_simulated_to_the_closest_approach_decides_as_a_long_one(certs):
