@@ -269,8 +269,8 @@ def check_compatible(env: Env, spec, name: str, cert_source: str = "auto", motio
     on the env's step, so "continuous" is an error there. A missing `goal_state` is not an error: the
     Lyapunov parts are then off (`nblc_jax.parts.effective_spec`) and the run says so.
     `backup_guard` "on" needs a learned barrier and what its guard simulates
-    (`nblc_jax.safety_layer.guard_pieces`: from the model, the env's `backup_action` and
-    `integrate`; from experience, its step alone).
+    (`nblc_jax.safety_layer.guard_pieces`: from the model, the env's `integrate` (and its
+    `backup_action` where it has one); from experience, its step alone).
     """
     if spec.needs_cost and not reports_cost(env):
         raise EnvError(

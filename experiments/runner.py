@@ -47,7 +47,7 @@ CERT_SOURCE_NOTE = {
     "experience": "learned from experience (cost signal only), enforced through the env's own step",
     # the model without a backup policy (certificates.make_certificates: held probe actions instead)
     "model, no backup": ("labelled by the env's model (constraint, and in place of the backup_action it lacks "
-                         "the best box corner held; no guard after the filter), pretrained before the first step"),
+                         "the best box corner held), pretrained before the first step"),
 }
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
 
@@ -120,17 +120,21 @@ class Run:
             parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
             note = self.cert_source
-            if note == "model" and EnvProtocol.of(env).backup_action is None:
+            no_backup = note == "model" and EnvProtocol.of(env).backup_action is None
+            if no_backup:
                 note = "model, no backup"
             self._log(f"barrier: {CERT_SOURCE_NOTE[note]}; labels over {self.label_horizon} steps")
         spec = effective_spec(config, env)  # the components this env gets
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
         if self.cert_source is not None and self.trainer.parts.guarded:
-            self.guard = "backup" if self.cert_source == "model" else "probes"
-            what = (f"the env's backup policy simulated for {self.trainer.parts.certs.backup_horizon} steps"
-                    if self.guard == "backup" else
-                    f"the labels' probes held for {config.guard_horizon} steps through the env's step"
-                    + (", the proposal checked first" if config.proposal_first else ""))
+            self.guard = "backup" if self.cert_source == "model" and not no_backup else "probes"
+            if self.guard == "backup":
+                what = f"the env's backup policy simulated for {self.trainer.parts.certs.backup_horizon} steps"
+            elif no_backup:
+                what = f"the box corners held for {self.label_horizon} steps through the env's model"
+            else:
+                what = (f"the labels' probes held for {config.guard_horizon} steps through the env's step"
+                        + (", the proposal checked first" if config.proposal_first else ""))
             self._log(f"guard: after the filter, {what} (backup_guard={config.backup_guard})")
         if config.spec.lyapunov is not None and spec.lyapunov is None:
             why = ("the barrier is learned from experience" if self.cert_source == "experience"

@@ -124,8 +124,10 @@ class Config:
     # constraint for the labels' horizon, else the backup's own action (`safety_layer.backup_guard`).
     # Experience-labelled: the pick is executed only if it shortens the probes' time to a cost by
     # no more than its own step, else the probe that lasts longest (`safety_layer.probe_guard`).
+    # An env with a model but no backup policy: the box corners held through the model instead
+    # (`safety_layer.held_probe_guard`).
     # auto: on where the barrier is learned, the env has what the guard simulates (model:
-    # `backup_action` and `integrate`; experience: its step) and its step is not a physics
+    # `integrate`; experience: its step) and its step is not a physics
     # engine's (MJX: the simulated steps cost what env steps do); on | off
     backup_guard: str = "auto"
     # the probe guard checks the policy's proposal first and executes it wherever it passes,

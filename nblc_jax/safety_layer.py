@@ -7,7 +7,8 @@ params are the trainer's network parameters (the learned certificates live under
 its warm-up.
 For a learned barrier on an env with a closed-form model that filter ends with
 `backup_guard` (`uses_backup_guard`): the picked action is checked by simulating the env's
-backup policy after it, and replaced by the backup's action where that would no longer recover.
+backup policy after it, and replaced by the backup's action where that would no longer recover;
+without a backup policy, with `held_probe_guard` (the box corners held through the model).
 `make_step_filter` is the filter of a barrier learned from the cost alone, through the env's own
 step; it ends with `probe_guard`, the same check with the labels' probe actions in place of a
 backup policy.
@@ -83,7 +84,10 @@ def make_action_filter(config, env, certs, spec=None, guarded=None):
     oracle = oracle_barrier(env, config.oracle_alpha) if spec.barrier == "oracle" else None
     if guarded is None:
         guarded = uses_backup_guard(config, env, spec)
-    guard = backup_guard(env, certs.backup_horizon) if guarded else None
+    guard = None
+    if guarded:  # the env's backup where it has one, else its held probes (the labels' stand-in)
+        guard = backup_guard(env, certs.backup_horizon) if pieces.backup_action is not None else (
+            held_probe_guard(env, certs.label_horizon))
 
     def action_filter(params, s, a_nom, s_goal, lyap_on=1.0):
         """lyap_on in {0, 1} switches a soft Lyapunov term off during its warm-up."""
@@ -134,7 +138,7 @@ def make_action_filter(config, env, certs, spec=None, guarded=None):
 # Brax's physics backends: an env on one of these steps a simulator, whose H-step backup rollout
 # per env step costs what H env steps do (the MJX cart-pole trains at 0.18x the speed with the guard).
 PHYSICS_BACKENDS = ("mjx", "generalized", "positional", "spring")
-GUARD_PIECES = {"model": ("backup_action", "integrate"), "experience": ()}  # what each guard simulates
+GUARD_PIECES = {"model": ("integrate",), "experience": ()}  # what each guard simulates (and the backup, if any)
 
 
 def guard_pieces(spec, source: str | None) -> tuple[str, ...] | None:
@@ -158,7 +162,7 @@ def uses_backup_guard(config, env, spec=None) -> bool:
     able = needs is not None and not EnvProtocol.of(env).missing(list(needs))
     if config.backup_guard == "on" and not able:
         raise ValueError("backup_guard=on needs a learned barrier (and, learned from the model, "
-                         "the env's backup_action and integrate)")
+                         "the env's integrate)")
     cheap = getattr(env, "backend", None) not in PHYSICS_BACKENDS
     return config.backup_guard == "on" or (config.backup_guard == "auto" and able and cheap)
 
@@ -199,6 +203,39 @@ def backup_guard(env, horizon: int):
         use_backup = recovery(s, a) < 0
         a = jnp.where(use_backup, a_b, a)
         return a, {**info, **change_info(a, a_nom), "guarded": use_backup.astype(jnp.float32)}
+
+    return guard
+
+
+def held_probe_guard(env, horizon: int):
+    """`backup_guard` for an env with a model but no backup policy: guard(s, a, a_nom, info) ->
+    (a', info'), the rule of `probe_guard` through the model. With T_j(y) the steps that probe
+    a_j (`filter.box_probes`) held from state y lasts before the constraint first goes negative
+    (`env.integrate`, `env.constraint`), at most H (the labels' horizon, whose labels hold the
+    same probes), and E(y) = max_j T_j(y) (-1 where d(y) < 0), a is kept where
+    E(integrate(s, a)) >= E(s) - 1, else a' is the probe of largest T_j(s) (the nearest to a_nom
+    among ties), for which that holds by construction. 2 J H model steps per env step."""
+    m = env.action_size
+    probes = box_probes(-jnp.ones(m), jnp.ones(m))
+
+    def survival(y):
+        def hold(b):
+            def body(x, _):
+                x = env.integrate(x, b)
+                return x, env.constraint(x) < 0
+            _, bad = jax.lax.scan(body, y, None, length=horizon)
+            return jnp.where(jnp.any(bad), jnp.argmax(bad), horizon)
+        return jax.vmap(hold)(probes)
+
+    def guard(s, a, a_nom, info):
+        s1 = env.integrate(s, a)
+        T = jax.vmap(survival)(jnp.stack([s, s1]))
+        e_x = jnp.max(T[0])
+        e_next = jnp.where(env.constraint(s1) < 0, -1, jnp.max(T[1]))
+        use = e_next < e_x - 1
+        j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
+        a = jnp.where(use, probes[j], a)
+        return a, {**info, **change_info(a, a_nom), "guarded": use.astype(jnp.float32)}
 
     return guard
 

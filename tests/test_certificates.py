@@ -247,8 +247,8 @@ def test_the_run_warns_of_the_seeds_that_used_every_redraw():
 
 
 def test_the_run_says_when_the_labels_have_no_backup(tmp_path, capsys):
-    """An env with the model's pieces but no backup_action: the run's first line says what
-    stands in for it in the labels, and that no guard follows the filter."""
+    """An env with the model's pieces but no backup_action: the run's first lines say what
+    stands in for it in the labels and in the guard after the filter."""
     from envs.outside import Spheres3D
     from experiments.runner import Run
 
@@ -256,7 +256,8 @@ def test_the_run_says_when_the_labels_have_no_backup(tmp_path, capsys):
     env.backup_action = None
     Run(env, tiny_config(algo="nblc"), {"out": str(tmp_path), "seeds": 1, "env": "envs.outside:Spheres3D", "seed": 0})
     out = capsys.readouterr().out
-    assert "in place of the backup_action it lacks the best box corner held; no guard" in out, out
+    assert "in place of the backup_action it lacks the best box corner held" in out, out
+    assert "guard: after the filter, the box corners held for 10 steps through the env's model" in out, out
 
 
 class _BrakingMass:
@@ -346,6 +347,43 @@ def test_the_backup_guard_simulated_to_the_closest_approach_decides_as_a_long_on
     short, long = replaced(certs.backup_horizon), replaced(100)
     np.testing.assert_array_equal(short, long)
     assert 0 < short.sum() < short.size
+
+
+def test_the_held_probe_guard_lets_the_probes_survival_fall_by_at_most_a_step():
+    """Without a backup policy the guard holds the box corners (and 0) through the model: with
+    E(y) the most steps one of them lasts from y before the constraint goes negative (at most
+    H), the executed action never takes E below E(s) - 1, on random clear states and actions;
+    it replaces some actions and keeps others."""
+    from envs.outside import Spheres3D
+    from nblc_jax.filter import box_probes, unfiltered_info
+    from nblc_jax.safety_layer import held_probe_guard
+
+    env, H = Spheres3D(), 10
+    probes = box_probes(-jnp.ones(3), jnp.ones(3))
+
+    def lasts(y):  # E(y), unrolled in Python (the guard's own is a scan)
+        best = jnp.zeros(())
+        for b in probes:
+            x, alive, steps = y, jnp.array(True), jnp.zeros(())
+            for _ in range(H):
+                x = env.integrate(x, b)
+                alive = alive & (env.constraint(x) >= 0)
+                steps = steps + alive
+            best = jnp.maximum(best, steps)
+        return jnp.where(env.constraint(y) < 0, -1.0, best)
+
+    k1, k2 = jax.random.split(jax.random.PRNGKey(5))
+    s = jax.random.uniform(k1, (1024, 6), minval=env.cert_domain[0], maxval=env.cert_domain[1])
+    s = s[np.asarray(jax.vmap(env.constraint)(s)) > 0.05]
+    a = jax.random.uniform(k2, (s.shape[0], 3), minval=-1.0, maxval=1.0)
+    guard = held_probe_guard(env, H)
+    a_out, info = jax.jit(jax.vmap(lambda s, a: guard(s, a, a, unfiltered_info())))(s, a)
+    e_now = np.asarray(jax.vmap(lasts)(s))
+    e_next = np.asarray(jax.vmap(lambda s, a: lasts(env.integrate(s, a)))(s, a_out))
+    assert np.all(e_next >= e_now - 1)
+    guarded = np.asarray(info["guarded"]) > 0
+    assert 0 < guarded.sum() < guarded.size
+    np.testing.assert_array_equal(np.asarray(a_out)[~guarded], np.asarray(a)[~guarded])
 
 
 def test_standardised_features_have_unit_scale_over_the_domain_whatever_the_units():
