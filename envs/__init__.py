@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
 import operator
 from typing import Any, Callable
 
@@ -136,7 +137,17 @@ def _make_from_import_path(path: str, kwargs: dict[str, Any]) -> Env:
         obj = getattr(obj, part)
     if not callable(obj):
         raise EnvError(f"env {path!r}: {attr} is a {type(obj).__name__}, not a class or factory")
-    env = obj(**kwargs)
+    if kwargs:  # kwargs the factory does not take are the user's --env-kwargs, not the env's bug
+        try:
+            inspect.signature(obj).bind(**kwargs)
+        except TypeError as e:
+            raise EnvError(f"bad --env-kwargs for {path}: {e}") from None
+        except ValueError:  # no signature to check (a builtin): the call below tells
+            pass
+    try:
+        env = obj(**kwargs)
+    except Exception as e:  # the env's own code failed: report it in one line, as an import's
+        raise EnvError(f"env {path!r}: {attr}(...) failed ({_first_line(e)})") from None
     missing = [n for n in ENV_MEMBERS if not hasattr(env, n)]
     if missing:
         raise EnvError(
@@ -145,7 +156,11 @@ def _make_from_import_path(path: str, kwargs: dict[str, Any]) -> Env:
         )
     # The observation's size from reset's traced output, not the env's `observation_size`: on a
     # Brax MJX env that property runs a reset eagerly (about 40 s on a CPU).
-    if observation_size(env) is None:
+    try:
+        size = observation_size(env)
+    except Exception as e:  # reset, traced, failed
+        raise EnvError(f"env {path!r}: its reset failed ({_first_line(e)})") from None
+    if size is None:
         raise EnvError(f"env {path!r}: its observation is not one flat array; the trainer needs flat "
                        "array observations and actions (an int size)")
     try:

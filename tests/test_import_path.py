@@ -147,6 +147,18 @@ class DictObsSlider(PlaygroundSlider):
         return state.replace(obs={"state": state.obs, "privileged_state": jnp.concatenate([state.obs, state.obs[:1]])})
 
 
+def failing_factory():
+    """A factory with a bug of its own: the CLI reports it in one line, not as a kwargs problem."""
+    raise AttributeError("property 'goal_mask' of 'Env' object has no setter")
+
+
+class BadResetSlider(Slider):
+    """An env whose reset fails when traced (a shape bug, a TypeError from jnp)."""
+
+    def reset(self, rng):
+        return super().reset(rng).replace(obs=jnp.zeros(3) - jnp.zeros(6))
+
+
 class SafeSlider(Slider):
     """The Brax-style slider with the constrained protocol but no `dynamics` and no goal: the
     filter uses h(s') - h(s) >= -alpha dt h(s) through `integrate`, the Lyapunov parts are off."""
@@ -264,11 +276,17 @@ def test_bad_import_paths_give_one_line_errors(tmp_path, monkeypatch):
         ":Env": "expected the form package.module:ClassOrFactory",
         f"{MODULE}:": "expected the form package.module:ClassOrFactory",
         "not_registered": "or package.module:ClassOrFactory",
+        f"{MODULE}:failing_factory": "failing_factory(...) failed (AttributeError: property 'goal_mask'",
+        f"{MODULE}:BadResetSlider": "its reset failed (TypeError: ",
     }
     for name, expected in cases.items():
         with pytest.raises(envs.EnvError) as err:
             envs.make_from_spec(name, {})
         assert expected in str(err.value) and "\n" not in str(err.value), (name, str(err.value))
+        assert "--env-kwargs" not in str(err.value), (name, str(err.value))  # none were given
+    with pytest.raises(envs.EnvError) as err:  # kwargs the factory does not take: the user's
+        envs.make_from_spec(f"{MODULE}:Slider", {"wheels": 3})
+    assert str(err.value).startswith(f"bad --env-kwargs for {MODULE}:Slider: ") and "wheels" in str(err.value)
 
 
 @pytest.mark.parametrize("factory", ["SafeSlider", "SafePlaygroundSlider"])
