@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from nblc_jax.filter import best_barrier_rate, condition_in_action
+from nblc_jax.filter import best_barrier_rate, box_probes, condition_in_action
 from nblc_jax.networks import MLP
 from nblc_jax.param_keys import BARRIER, LYAPUNOV
 from nblc_jax.protocol import EnvProtocol
@@ -273,7 +273,7 @@ def make_certificates(env, config) -> Certificates:
     lyap_c, lyap_eps, dt = config.lyap_c, config.lyap_eps, env.dt
     domain_low, domain_high = env.cert_domain
     probes = _probe_actions(m)
-    held_probes = jnp.concatenate([probes, jnp.zeros((1, m))]) if m <= 3 else probes  # with a = 0
+    held_probes = box_probes(a_low, a_high)  # the corners (face centres for m > 3) and 0: the held-probe guard's
     motion = motion_model(env, kind=config.motion)
     f, step, step_dt = motion["dynamics"], motion["step"], motion["dt"]
     b_features = standardised(barrier_inputs(env, motion, features), domain_low, domain_high)

@@ -233,11 +233,16 @@ def held_probe_guard(env, horizon: int):
         e_x = jnp.max(T[0])
         e_next = jnp.where(env.constraint(s1) < 0, -1, jnp.max(T[1]))
         use = e_next < e_x - 1
-        j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
-        a = jnp.where(use, probes[j], a)
+        a = jnp.where(use, longest_probe(probes, T[0], a_nom), a)
         return a, {**info, **change_info(a, a_nom), "guarded": use.astype(jnp.float32)}
 
     return guard
+
+
+def longest_probe(probes: jax.Array, survival: jax.Array, a_nom: jax.Array) -> jax.Array:
+    """The probe (m,) of `probes` (J, m) that lasts longest from this state (its survival (J,)
+    is the maximum), the nearest to a_nom among ties: the probe guards' replacement."""
+    return probes[jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (survival < jnp.max(survival)))]
 
 
 def probe_guard(env, horizon: int):
@@ -280,9 +285,9 @@ def probe_guard(env, horizon: int):
             x_next = jax.tree.map(lambda u, v: jnp.where(nom_ok, u, v), x_nom, x_next)
             e_next = jnp.where(nom_ok, e_nom, e_next)
         use = e_next < e_x - 1
-        j = jnp.argmin(jnp.sum((probes - a_nom) ** 2, -1) + 1e9 * (T[0] < e_x))
-        a = jnp.where(use, probes[j], a)
-        x_next = jax.tree.map(lambda b, n: jnp.where(use, b, n), env.step(x, probes[j]), x_next)
+        fallback = longest_probe(probes, T[0], a_nom)
+        a = jnp.where(use, fallback, a)
+        x_next = jax.tree.map(lambda b, n: jnp.where(use, b, n), env.step(x, fallback), x_next)
         return a, {**info, **change_info(a, a_nom), "guarded": use.astype(jnp.float32)}, x_next
 
     return guard
