@@ -60,9 +60,9 @@ class Config:
     # ---- PPO
     num_minibatches: int = 8
     num_epochs: int = 4
-    # the epochs' shuffles: sort (jax.random.permutation) | feistel (nblc_jax.permutation: a
-    # keyed bijection, no sort; faster on CPU, other draws, so other results than sort's)
-    shuffle: str = "sort"
+    # the epochs' shuffles: feistel (nblc_jax.permutation: a keyed bijection, no sort; a quarter
+    # of a CPU iteration cheaper) | sort (jax.random.permutation; the results before 2026-12-25)
+    shuffle: str = "feistel"
     learning_rate: float = 3e-4
     # the PPO learning rate falls linearly to this fraction of itself over training (1: constant)
     lr_end_fraction: float = 1.0
