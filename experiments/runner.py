@@ -119,11 +119,14 @@ class Run:
         if self.cert_source is not None:
             parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
+            # the model's clearances are measured in units of sigma (certificates.constraint_scale)
+            self.constraint_scale = None if parts.experience else parts.certs.constraint_scale
             note = self.cert_source
             no_backup = note == "model" and EnvProtocol.of(env).backup_action is None
             if no_backup:
                 note = "model, no backup"
-            self._log(f"barrier: {CERT_SOURCE_NOTE[note]}; labels over {self.label_horizon} steps")
+            unit = "" if self.constraint_scale is None else f", in units of {self.constraint_scale:.4g} of the constraint"
+            self._log(f"barrier: {CERT_SOURCE_NOTE[note]}; labels over {self.label_horizon} steps{unit}")
         spec = effective_spec(config, env)  # the components this env gets
         self.guard = None  # which guard follows the learned barrier's filter (summary.json: guard)
         if self.cert_source is not None and self.trainer.parts.guarded:
@@ -511,6 +514,7 @@ class Run:
             "algo": self.config.algo,
             "cert_source": self.cert_source,
             **({"label_horizon": self.label_horizon, "guard": self.guard} if self.cert_source is not None else {}),
+            **({"constraint_scale": self.constraint_scale} if self.cert_source == "model" else {}),
             **({"correction_penalty": self.trainer.parts.correction_penalty}
                if self.config.spec.has_filter else {}),
             "lagrangian": bool(self.lagrangian),

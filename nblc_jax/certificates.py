@@ -22,7 +22,9 @@ i.e. how close to a hazard the system can be forced if the filter reacts `label_
 and then falls back to its safe-by-construction backup (braking, for a car), with
 H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its closest approach.
 Without a backup policy the best of the probe actions held for the H steps stands in for it
-(max over the box corners and a = 0, each held constant). "unsafe" is g < buffer and "safe" is g >= buffer +
+(max over the box corners and a = 0, each held constant). g is measured in units of sigma,
+the constraint's slope per unit of state (`constraint_scale`: 1 for a signed distance), so that
+the thresholds below do not depend on the units d is written in. "unsafe" is g < buffer and "safe" is g >= buffer +
 safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
 Labels are computed once, when a state enters a buffer, not in every gradient step.
 
@@ -160,6 +162,7 @@ class Certificates(NamedTuple):
     certified: Callable[[Any, Replay], Array]  # (barrier params, replay) -> certified fraction
     label_horizon: int  # backup steps behind each label: config's floor or `backup_horizon`
     backup_horizon: int  # the backup's own time to its closest approach (`backup_horizon`), >= 1
+    constraint_scale: float  # sigma: labels are clearances in units of it (`constraint_scale`)
 
 
 def _probe_actions(m: int) -> Array:
@@ -219,6 +222,38 @@ def barrier_inputs(env, motion: dict, features: Callable[[Array], Array]) -> Cal
 
 
 @functools.lru_cache(maxsize=16)  # per env object: a trainer, its checks and its tests share it
+def constraint_scale(env, samples: int = STANDARDISE_SAMPLES) -> float:
+    """sigma = median over `samples` uniform states of `env.cert_domain` (a fixed key) of
+    |P grad d(s)|, P the state coordinates the env's motion moves, rounded to 3 significant
+    digits: the constraint's units per unit of state, the unit the labels are measured in.
+
+    A clearance label is g(s) / sigma, a distance in the state's own units, so that
+    `barrier_buffer`, `barrier_safe_margin` and `barrier_eps` mean the same whatever units the
+    env writes d in: for a signed distance (the protocol's d, and every registered task's)
+    sigma is 1 exactly; the same unicycle with d in kilometres had every state labelled unsafe
+    (g < 0.1 km), with d in millimetres its barrier certified about half its safe states. A
+    slope, not a magnitude over the domain: a domain far larger than the reachable states does
+    not inflate the buffer. P leaves out coordinates the motion never changes (hazard centres
+    carried in the state). 1 where the slope is 0 or not finite (a piecewise-constant d). Runs
+    once, on the host, when the certificates are built.
+    """
+    pieces = EnvProtocol.of(env)
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+    probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
+
+    def moved(s):  # (n,): which coordinates any probe action moves, from s
+        if pieces.integrate is not None:
+            return jnp.any(jax.vmap(lambda a: env.integrate(s, a) != s)(probes), axis=0)
+        return jnp.any(jax.vmap(lambda a: env.dynamics(s, a) != 0)(probes), axis=0)
+
+    grads, moving = jax.device_get(jax.jit(jax.vmap(lambda s: (jax.grad(env.constraint)(s), moved(s))))(states))
+    mask = np.any(moving, axis=0)
+    slope = np.median(np.linalg.norm(np.where(mask, np.asarray(grads, np.float64), 0.0), axis=-1))
+    return float(f"{slope:.3g}") if np.isfinite(slope) and slope > 0 else 1.0
+
+
+@functools.lru_cache(maxsize=16)
 def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_MAX_STEPS,
                    tol: float = 1e-3) -> int:
     """Steps the env's backup policy needs to make its closest approach to a hazard.
@@ -227,15 +262,16 @@ def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_M
     backup is simulated for `max_steps` steps of `env.integrate`; per state, t* is the first
     step at which the running minimum of d comes within `tol` of its minimum over all the steps
     (after t*, the backup has brought the system to rest or away: d no longer falls). Returns
-    max over the states of t* (0 without a backup). A label that follows the backup for fewer
-    steps misses the closest approach of some states and calls them safer than they are. Runs
-    once, on the host, when the certificates are built.
+    max over the states of t* (0 without a backup). `tol` is in units of `constraint_scale`.
+    A label that follows the backup for fewer steps misses the closest approach of some states
+    and calls them safer than they are. Runs once, on the host, when the certificates are built.
     """
     backup = EnvProtocol.of(env).backup_action
     if backup is None:
         return 0
     low, high = env.cert_domain
     states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+    sigma = constraint_scale(env)
 
     @jax.jit
     @jax.vmap
@@ -246,7 +282,7 @@ def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_M
 
         _, d = jax.lax.scan(body, s, None, length=max_steps)
         running = jax.lax.cummin(jnp.concatenate([env.constraint(s)[None], d]))
-        return jnp.argmax(running <= running[-1] + tol), env.constraint(s) > 0
+        return jnp.argmax(running <= running[-1] + tol * sigma), env.constraint(s) > 0
 
     t, safe = jax.device_get(first_closest(states))
     return int(np.max(np.where(safe, t, 0)))
@@ -281,6 +317,7 @@ def make_certificates(env, config) -> Certificates:
     # docs/method.md): 7 steps on the planar tasks, 40 on the quadrotor.
     t_closest = max(1, backup_horizon(env))
     horizon = max(config.label_horizon, t_closest)
+    sigma = constraint_scale(env)
 
     def init(key):
         kb, kl = jax.random.split(key)
@@ -324,7 +361,7 @@ def make_certificates(env, config) -> Certificates:
             s1, g1 = rollout(s, lambda _: a, config.label_delay)
             return jnp.minimum(jnp.min(g1, initial=jnp.inf), recovery(s1))
 
-        return jnp.minimum(env.constraint(s), jnp.min(jax.vmap(after_probe)(probes)))
+        return jnp.minimum(env.constraint(s), jnp.min(jax.vmap(after_probe)(probes))) / sigma
 
     def clearance(states):
         return jax.vmap(clearance_one)(states)
@@ -430,7 +467,7 @@ def make_certificates(env, config) -> Certificates:
 
     return Certificates(
         init, barrier, lyapunov, clearance, labels, barrier_loss, lyapunov_loss,
-        init_buffers, update_buffers, sample_batch, certified, horizon, t_closest,
+        init_buffers, update_buffers, sample_batch, certified, horizon, t_closest, sigma,
     )
 
 

@@ -37,7 +37,8 @@ def test_lyapunov_is_zero_on_the_goal_set_and_positive_off_it(certs, seed):
 def test_labels_follow_the_braking_backup(certs):
     env, c, _ = certs
     # 0.2 m clear of the hazard at (-1.5, -1.5), on its left: driving straight at it at 2 m/s
-    # needs 0.31 m to brake, so the backup rollout enters the 0.1 m buffer: unsafe.
+    # needs 0.31 m to brake, so the backup rollout enters the 0.1 m buffer: unsafe. (Labels are
+    # in units of `constraint_scale`, 1 for the unicycle's signed distance.)
     x, y = -1.5 - 0.5 - 0.2, -1.5
     states = jnp.array([
         [0.0, 0.0, 0.0, 0.0],        # a hazard centre
@@ -50,8 +51,9 @@ def test_labels_follow_the_braking_backup(certs):
     unsafe, safe, g = c.labels(states)
     np.testing.assert_array_equal(np.asarray(unsafe), [1, 0, 1, 0, 0, 1])
     np.testing.assert_array_equal(np.asarray(safe), [0, 1, 0, 1, 1, 0])
+    metres = np.asarray(g) * c.constraint_scale
     # At rest the label is 0.2 m less what one step of worst-case acceleration, then braking, costs.
-    assert float(g[2]) < 0.1 and 0.18 < float(g[3]) < 0.2
+    assert metres[2] < 0.1 and 0.18 < metres[3] < 0.2
 
 
 def test_barrier_loss_hinges_by_hand(certs):
@@ -60,13 +62,14 @@ def test_barrier_loss_hinges_by_hand(certs):
     from envs.unicycle import SENSED
 
     h0 = -0.01 * np.log(SENSED)  # the soft-min of the sensed hazards' zeros
-    centre = jnp.array([[0.0, 0.0, 0.0, 0.0]])  # g = -0.5
+    centre = jnp.array([[0.0, 0.0, 0.0, 0.0]])  # g = -0.5 m, in units of sigma -0.5 / sigma
     far = jnp.array([[-3.0, 0.0, 0.0, 0.0]])
     g_centre, g_far = c.clearance(centre), c.clearance(far)
-    assert float(g_centre[0]) == pytest.approx(-0.5, abs=1e-5)  # at rest: braking keeps it there
+    g0 = -0.5 / c.constraint_scale
+    assert float(g_centre[0]) == pytest.approx(g0, abs=1e-5)  # at rest: braking keeps it there
     _, m = c.barrier_loss(zero, centre, g_centre)
-    # unsafe fit: |h - (g - buffer - eps)| = |h0 - (-0.5 - 0.1 - 0.02)|
-    assert float(m["barrier/unsafe_fit"]) == pytest.approx(abs(h0 + 0.62), abs=1e-5)
+    # unsafe fit: |h - (g - buffer - eps)| = |h0 - (g0 - 0.1 - 0.02)|
+    assert float(m["barrier/unsafe_fit"]) == pytest.approx(abs(h0 - g0 + 0.12), abs=1e-5)
     _, m = c.barrier_loss(zero, far, g_far)
     assert float(m["barrier/safe_hinge"]) == pytest.approx(0.02 - h0, abs=1e-5)
     both = jnp.concatenate([centre, far])
@@ -265,6 +268,7 @@ class _BrakingMass:
     backup stops within 10 steps, after which the clearance 5 - x stops falling."""
 
     dt = 0.1
+    state_size, action_size = 2, 1
     cert_domain = (jnp.array([-1.0, -1.0]), jnp.array([1.0, 1.0]))
 
     def integrate(self, s, a):
@@ -321,7 +325,7 @@ def test_without_a_backup_the_labels_hold_the_best_probe_action():
             worst.append(min(d1, max(least(x1, b, 20)[1] for b in (-1.0, 1.0, 0.0))))
         return min(float(env.constraint(s)), *worst)
 
-    labels = np.asarray(certs.clearance(states))
+    labels = np.asarray(certs.clearance(states)) * certs.constraint_scale  # in metres
     np.testing.assert_allclose(labels, [by_hand(s) for s in states], rtol=1e-5)
     assert labels[0] < 5.0 - 0.5  # 1 m/s toward the wall: over half a metre to stop
 
@@ -403,3 +407,30 @@ def test_standardised_features_have_unit_scale_over_the_domain_whatever_the_unit
     r = np.asarray(rows(jnp.array([300.0, 1.5])))
     np.testing.assert_allclose(r[0], -r[1] + 2 * np.asarray(rows(jnp.zeros(2)))[0], rtol=1e-5)
 
+
+
+def test_the_labels_do_not_depend_on_the_units_of_the_constraint():
+    """The same unicycle with its constraint in millimetres and in kilometres: the same labels
+    (clearances in units of the constraint's slope per unit of state) and the same backup
+    horizon. With the thresholds in d's own units the km one labelled every state unsafe."""
+    from nblc_jax.certificates import backup_horizon, constraint_scale
+
+    def scaled(k):
+        class Scaled(Unicycle):
+            def constraint(self, s):
+                return k * super().constraint(s)
+        return Scaled()
+
+    metres, mm, km = Unicycle(), scaled(1000.0), scaled(0.001)
+    # a signed distance has slope 1, also with the (unmoving) hazard centres in the state
+    assert constraint_scale(metres) == constraint_scale(Unicycle(randomize_obstacles=True)) == 1.0
+    assert (constraint_scale(mm), constraint_scale(km)) == (1000.0, 0.001)
+    assert backup_horizon(mm) == backup_horizon(km) == backup_horizon(metres)
+    states = jax.random.uniform(jax.random.PRNGKey(2), (64, 4), minval=metres.cert_domain[0],
+                                maxval=metres.cert_domain[1])
+    labels = [make_certificates(e, CONFIG).labels(states) for e in (metres, mm, km)]
+    for unsafe, safe, g in labels[1:]:
+        np.testing.assert_array_equal(np.asarray(unsafe), np.asarray(labels[0][0]))
+        np.testing.assert_array_equal(np.asarray(safe), np.asarray(labels[0][1]))
+        np.testing.assert_allclose(np.asarray(g), np.asarray(labels[0][2]), rtol=1e-4, atol=1e-6)
+    assert 0 < float(labels[0][0].mean()) < 1  # both kinds among the states
