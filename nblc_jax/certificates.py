@@ -222,6 +222,32 @@ def barrier_inputs(env, motion: dict, features: Callable[[Array], Array]) -> Cal
 
 
 @functools.lru_cache(maxsize=16)  # per env object: a trainer, its checks and its tests share it
+def _backup_rollouts(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_MAX_STEPS):
+    """From `samples` uniform states of `env.cert_domain` (a fixed key), the backup policy
+    simulated for `max_steps` steps of `env.integrate`: d along each rollout (samples,
+    max_steps + 1) and which state coordinates moved on any of them (n,) bool, as numpy
+    arrays; None without a backup. One jitted program, run once on the host."""
+    backup = EnvProtocol.of(env).backup_action
+    if backup is None:
+        return None
+    low, high = env.cert_domain
+    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+
+    @jax.jit
+    @jax.vmap
+    def rollout(s0):
+        def body(s, _):
+            s = env.integrate(s, backup(s))
+            return s, (env.constraint(s), s != s0)
+
+        _, (d, moved) = jax.lax.scan(body, s0, None, length=max_steps)
+        return jnp.concatenate([env.constraint(s0)[None], d]), jnp.any(moved, axis=0)
+
+    d, moved = jax.device_get(rollout(states))
+    return np.asarray(d), np.any(moved, axis=0)
+
+
+@functools.lru_cache(maxsize=16)
 def constraint_scale(env, samples: int = STANDARDISE_SAMPLES) -> float:
     """sigma = median over `samples` uniform states of `env.cert_domain` (a fixed key) of
     |P grad d(s)|, P the state coordinates the env's motion moves, rounded to 3 significant
@@ -233,22 +259,25 @@ def constraint_scale(env, samples: int = STANDARDISE_SAMPLES) -> float:
     sigma is 1 exactly; the same unicycle with d in kilometres had every state labelled unsafe
     (g < 0.1 km), with d in millimetres its barrier certified about half its safe states. A
     slope, not a magnitude over the domain: a domain far larger than the reachable states does
-    not inflate the buffer. P leaves out coordinates the motion never changes (hazard centres
-    carried in the state). 1 where the slope is 0 or not finite (a piecewise-constant d). Runs
-    once, on the host, when the certificates are built.
+    not inflate the buffer. P leaves out the coordinates the motion never changes (hazard
+    centres carried in the state): those the backup's rollouts of `backup_horizon` leave
+    unchanged (so no physics step is compiled for this alone), else, without a backup, those
+    where `dynamics` is 0 for every box corner and a = 0, else none. 1 where the slope is 0 or not finite (a
+    piecewise-constant d). Runs once, on the host, when the certificates are built.
     """
     pieces = EnvProtocol.of(env)
     low, high = env.cert_domain
     states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
-    probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
-
-    def moved(s):  # (n,): which coordinates any probe action moves, from s
-        if pieces.integrate is not None:
-            return jnp.any(jax.vmap(lambda a: env.integrate(s, a) != s)(probes), axis=0)
-        return jnp.any(jax.vmap(lambda a: env.dynamics(s, a) != 0)(probes), axis=0)
-
-    grads, moving = jax.device_get(jax.jit(jax.vmap(lambda s: (jax.grad(env.constraint)(s), moved(s))))(states))
-    mask = np.any(moving, axis=0)
+    grads = jax.device_get(jax.jit(jax.vmap(jax.grad(env.constraint)))(states))
+    rollouts = _backup_rollouts(env, BACKUP_SAMPLES, BACKUP_MAX_STEPS)  # computed for the horizon anyway
+    if rollouts is not None:
+        mask = rollouts[1]
+    elif pieces.dynamics is not None:
+        probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
+        moves = jax.jit(jax.vmap(lambda s: jnp.any(jax.vmap(lambda a: env.dynamics(s, a) != 0)(probes), axis=0)))
+        mask = np.any(jax.device_get(moves(states[:BACKUP_SAMPLES])), axis=0)
+    else:
+        mask = np.ones(low.shape[0], bool)
     slope = np.median(np.linalg.norm(np.where(mask, np.asarray(grads, np.float64), 0.0), axis=-1))
     return float(f"{slope:.3g}") if np.isfinite(slope) and slope > 0 else 1.0
 
@@ -259,33 +288,21 @@ def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_M
     """Steps the env's backup policy needs to make its closest approach to a hazard.
 
     From `samples` uniform states of `env.cert_domain` (a fixed key) with constraint d > 0, the
-    backup is simulated for `max_steps` steps of `env.integrate`; per state, t* is the first
-    step at which the running minimum of d comes within `tol` of its minimum over all the steps
-    (after t*, the backup has brought the system to rest or away: d no longer falls). Returns
-    max over the states of t* (0 without a backup). `tol` is in units of `constraint_scale`.
-    A label that follows the backup for fewer steps misses the closest approach of some states
-    and calls them safer than they are. Runs once, on the host, when the certificates are built.
+    backup is simulated for `max_steps` steps of `env.integrate` (`_backup_rollouts`); per
+    state, t* is the first step at which the running minimum of d comes within `tol` of its
+    minimum over all the steps (after t*, the backup has brought the system to rest or away: d
+    no longer falls). Returns max over the states of t* (0 without a backup). `tol` is in units
+    of `constraint_scale`. A label that follows the backup for fewer steps misses the closest
+    approach of some states and calls them safer than they are. Runs once, on the host, when
+    the certificates are built.
     """
-    backup = EnvProtocol.of(env).backup_action
-    if backup is None:
+    rollouts = _backup_rollouts(env, samples, max_steps)  # positional: one cache entry with constraint_scale's
+    if rollouts is None:
         return 0
-    low, high = env.cert_domain
-    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
-    sigma = constraint_scale(env)
-
-    @jax.jit
-    @jax.vmap
-    def first_closest(s):
-        def body(s, _):
-            s = env.integrate(s, backup(s))
-            return s, env.constraint(s)
-
-        _, d = jax.lax.scan(body, s, None, length=max_steps)
-        running = jax.lax.cummin(jnp.concatenate([env.constraint(s)[None], d]))
-        return jnp.argmax(running <= running[-1] + tol * sigma), env.constraint(s) > 0
-
-    t, safe = jax.device_get(first_closest(states))
-    return int(np.max(np.where(safe, t, 0)))
+    d = rollouts[0]
+    running = np.minimum.accumulate(d, axis=1)
+    t = np.argmax(running <= running[:, -1:] + d.dtype.type(tol * constraint_scale(env)), axis=1)
+    return int(np.max(np.where(d[:, 0] > 0, t, 0)))
 
 
 def make_certificates(env, config) -> Certificates:
