@@ -158,7 +158,9 @@ class Config:
     replay_perturb: float = 0.02  # jitter around visited states, as a fraction of the domain
     barrier_eps: float = 0.02  # classification margin
     barrier_dot_eps: float = 0.0  # margin in the derivative hinge
-    barrier_buffer: float = 0.1  # states with constraint < buffer are labelled unsafe
+    # the model's labels g are clearances in units of certificates.constraint_scale (1 for a
+    # signed distance: metres for a state in metres), whatever units the env's constraint has
+    barrier_buffer: float = 0.1  # states with g < buffer are labelled unsafe
     barrier_safe_margin: float = 0.05  # states with g >= buffer + this are labelled safe
     # steps of the env's backup policy behind each label: a floor, raised to the backup's own
     # closest-approach time (`certificates.backup_horizon`); the cost labels' horizon as given
