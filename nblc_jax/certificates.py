@@ -24,8 +24,9 @@ H = max(label_horizon, `backup_horizon(env)`), the backup's own time to its clos
 Without a backup policy the best of the probe actions held for the H steps stands in for it
 (max over the box corners and a = 0, each held constant). g is measured in units of sigma,
 the constraint's slope per unit of state (`constraint_scale`: 1 for a signed distance), so that
-the thresholds below do not depend on the units d is written in. "unsafe" is g < buffer and "safe" is g >= buffer +
-safe_margin: the buffer inflates the hazards so that the learned boundary keeps its distance.
+the thresholds below do not depend on the units d is written in. "unsafe" is g < buffer and
+"safe" is g >= buffer + safe_margin: the buffer inflates the hazards so that the learned
+boundary keeps its distance.
 Labels are computed once, when a state enters a buffer, not in every gradient step.
 
 Losses (masked means over a batch of labelled states):
@@ -178,6 +179,13 @@ BACKUP_SAMPLES = 256  # domain states the backup's closest approach is measured 
 BACKUP_MAX_STEPS = 100  # how long the backup is simulated for it (5 s at dt = 0.05)
 
 
+def domain_samples(low: Array, high: Array, samples: int) -> Array:
+    """`samples` uniform states of the box [low, high] (samples, n), from one fixed key: the
+    host-side surveys of the domain (feature statistics, the backup's rollouts, the constraint's
+    slope) all see the same states."""
+    return jax.random.uniform(jax.random.PRNGKey(0), (samples,) + jnp.shape(low), minval=low, maxval=high)
+
+
 def standardised(features: Callable[[Array], Array], low: Array, high: Array,
                  samples: int = STANDARDISE_SAMPLES) -> Callable[[Array], Array]:
     """s -> (features(s) - mu) / sigma, mu and sigma (d,) the mean and standard deviation of each
@@ -188,7 +196,7 @@ def standardised(features: Callable[[Array], Array], low: Array, high: Array,
     The barrier's tanh units then start in their linear range whatever the env's units: inputs
     in metres over an arena of 100 would saturate them and leave a constant, dead barrier.
     """
-    states = jax.random.uniform(jax.random.PRNGKey(0), (samples,) + jnp.shape(low), minval=low, maxval=high)
+    states = domain_samples(low, high, samples)
     f = jax.vmap(features)(states)
     axes = tuple(range(f.ndim - 1))
     mu, sigma = jnp.mean(f, axes), jnp.std(f, axes)
@@ -231,7 +239,7 @@ def _backup_rollouts(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP
     if backup is None:
         return None
     low, high = env.cert_domain
-    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+    states = domain_samples(low, high, samples)
 
     @jax.jit
     @jax.vmap
@@ -262,20 +270,20 @@ def constraint_scale(env, samples: int = STANDARDISE_SAMPLES) -> float:
     not inflate the buffer. P leaves out the coordinates the motion never changes (hazard
     centres carried in the state): those the backup's rollouts of `backup_horizon` leave
     unchanged (so no physics step is compiled for this alone), else, without a backup, those
-    where `dynamics` is 0 for every box corner and a = 0, else none. 1 where the slope is 0 or not finite (a
-    piecewise-constant d). Runs once, on the host, when the certificates are built.
+    where `dynamics` is 0 for every box corner and a = 0, else none. 1 where the slope is 0 or
+    not finite (a piecewise-constant d). Runs once, on the host, when the certificates are built.
     """
     pieces = EnvProtocol.of(env)
     low, high = env.cert_domain
-    states = jax.random.uniform(jax.random.PRNGKey(0), (samples, low.shape[0]), minval=low, maxval=high)
+    states = domain_samples(low, high, samples)
     grads = jax.device_get(jax.jit(jax.vmap(jax.grad(env.constraint)))(states))
     rollouts = _backup_rollouts(env, BACKUP_SAMPLES, BACKUP_MAX_STEPS)  # computed for the horizon anyway
     if rollouts is not None:
         mask = rollouts[1]
     elif pieces.dynamics is not None:
         probes = box_probes(-jnp.ones(env.action_size), jnp.ones(env.action_size))
-        moves = jax.jit(jax.vmap(lambda s: jnp.any(jax.vmap(lambda a: env.dynamics(s, a) != 0)(probes), axis=0)))
-        mask = np.any(jax.device_get(moves(states[:BACKUP_SAMPLES])), axis=0)
+        moves = jax.jit(jax.vmap(lambda s: jax.vmap(lambda a: env.dynamics(s, a) != 0)(probes)))
+        mask = np.any(jax.device_get(moves(states[:BACKUP_SAMPLES])), axis=(0, 1))
     else:
         mask = np.ones(low.shape[0], bool)
     slope = np.median(np.linalg.norm(np.where(mask, np.asarray(grads, np.float64), 0.0), axis=-1))
@@ -296,7 +304,7 @@ def backup_horizon(env, samples: int = BACKUP_SAMPLES, max_steps: int = BACKUP_M
     approach of some states and calls them safer than they are. Runs once, on the host, when
     the certificates are built.
     """
-    rollouts = _backup_rollouts(env, samples, max_steps)  # positional: one cache entry with constraint_scale's
+    rollouts = _backup_rollouts(env, samples, max_steps)  # positional, as constraint_scale calls it
     if rollouts is None:
         return 0
     d = rollouts[0]
