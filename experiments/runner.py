@@ -116,11 +116,12 @@ class Run:
         self.programs_loaded = None  # of the 4 programs, how many came traced from disk (None: cache off)
         self.selected_steps = None  # keep_best: env steps of each seed's chosen evaluation
         self.cert_source = cert_source(config, env) if config.spec.learns_barrier else None
+        self.constraint_scale = None  # sigma of the model's labels (certificates.constraint_scale)
         if self.cert_source is not None:
             parts = self.trainer.parts  # the labels' horizon H: as given, or the backup's derived one
             self.label_horizon = parts.xcerts.horizon if parts.experience else parts.certs.label_horizon
-            # the model's clearances are measured in units of sigma (certificates.constraint_scale)
-            self.constraint_scale = None if parts.experience else parts.certs.constraint_scale
+            if not parts.experience:
+                self.constraint_scale = parts.certs.constraint_scale
             note = self.cert_source
             no_backup = note == "model" and EnvProtocol.of(env).backup_action is None
             if no_backup:
@@ -514,7 +515,7 @@ class Run:
             "algo": self.config.algo,
             "cert_source": self.cert_source,
             **({"label_horizon": self.label_horizon, "guard": self.guard} if self.cert_source is not None else {}),
-            **({"constraint_scale": self.constraint_scale} if self.cert_source == "model" else {}),
+            **({"constraint_scale": self.constraint_scale} if self.constraint_scale is not None else {}),
             **({"correction_penalty": self.trainer.parts.correction_penalty}
                if self.config.spec.has_filter else {}),
             "lagrangian": bool(self.lagrangian),

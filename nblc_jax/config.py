@@ -60,8 +60,8 @@ class Config:
     # ---- PPO
     num_minibatches: int = 8
     num_epochs: int = 4
-    # the epochs' shuffles: feistel (nblc_jax.permutation: a keyed bijection, no sort; a quarter
-    # of a CPU iteration cheaper) | sort (jax.random.permutation; the results before 2026-12-25)
+    # the epochs' shuffles: feistel (nblc_jax.permutation: a keyed bijection, no sort; on 2 CPU
+    # cores ppo 1.5x, nblc 1.25x faster) | sort (jax.random.permutation; results before 2026-12-25)
     shuffle: str = "feistel"
     learning_rate: float = 3e-4
     # the PPO learning rate falls linearly to this fraction of itself over training (1: constant)
