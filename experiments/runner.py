@@ -50,6 +50,7 @@ CERT_SOURCE_NOTE = {
                          "the best box corner held), pretrained before the first step"),
 }
 FINAL_STREAM = 0xF1E1D  # key stream of the evaluation after training
+CONFIRM_STREAM = 0xC0F1  # key stream of keep_best's second test (`trainer.confirm_best`)
 
 # wall_s: seconds since the run started (its clock starts before compiling and carries over a
 # --resume); process_s: seconds since this process started (run.process_age: interpreter start-up,
@@ -409,6 +410,8 @@ class Run:
                 wall = wall_before + time.perf_counter() - t_start
                 self._record(m, prev, index, wall, tb, sps=self.seeds * cfg.iters_per_eval * cfg.batch_size / dt)
                 prev = m.totals
+                if index == n_chunks:
+                    ts = self._confirm_best(ts)  # before the last save: a resumed run reports the same
                 if index % int(self.meta.get("checkpoint_every", 1)) == 0 or index == n_chunks:
                     ckpt.save(index, ts, {"eval_index": index, "wall_s": wall,
                                           "train_s": self.timings["train_s"]})
@@ -465,15 +468,30 @@ class Run:
             + ("" if reach is None else f" | goal reach {reach:.2f}")
         )
 
+    def _episodes(self, ts, stream: int):
+        """final_eval_episodes per seed (seeds, episodes), from repeated calls of the compiled
+        evaluation on the key streams stream, stream + 1, ..."""
+        calls = -(-self.config.final_eval_episodes // self.config.num_eval_envs)
+        parts = [self._evaluate(ts, stream + i) for i in range(calls)]
+        return {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
+
+    def _confirm_best(self, ts):
+        """keep_best's choice tested against the last parameters on final_eval_episodes fresh
+        episodes, the same for both (`trainer.confirm_best`); ts as it is without keep_best."""
+        if ts.best is None:
+            return ts
+        best_ev, last_ev = (self._episodes(t, CONFIRM_STREAM) for t in (self.trainer.selected(ts), ts))
+        confirm = sharding.seed_vmap(self.trainer.confirm_best, mesh=self.mesh, in_axes=(SEED_AXES, 0, 0),
+                                     out_axes=SEED_AXES)
+        # the state keeps its placement: the compiled evaluation it goes on to is pinned to it
+        return jit(confirm, out_shardings=jax.tree.map(lambda x: x.sharding, ts))(ts, best_ev, last_ev)
+
     def _final_eval(self, ts):
         """final_eval_episodes per seed: repeated calls of the compiled evaluation, on a key
         stream apart from the evaluations that chose the parameters."""
-        calls = -(-self.config.final_eval_episodes // self.config.num_eval_envs)
         chosen = self.trainer.selected(ts)  # keep_best: each seed's best evaluation's parameters
         self.selected_steps = None if ts.best is None else np.asarray(multihost.to_host(ts.best.env_steps)).reshape(-1)
-        parts = [self._evaluate(chosen, FINAL_STREAM + i) for i in range(calls)]
-        ev = {k: np.concatenate([p[k] for p in parts], axis=-1) for k in parts[0]}
-        return ev, multihost.to_host(ts.totals)
+        return self._episodes(chosen, FINAL_STREAM), multihost.to_host(ts.totals)
 
     def _per_seed(self, ev, totals) -> list[dict[str, Any]]:
         """The final metrics of each seed, for intervals over seeds."""

@@ -22,7 +22,9 @@ into the module-level stages. One iteration (all inside jit, vmappable over seed
 
 Every `iters_per_eval` iterations (`run_chunk`) an evaluation (`rollout.evaluate`); with
 `keep_best` each seed keeps the parameters of its best evaluation (`Best`,
-`metrics.better_evaluation`), which `selected` returns for the evaluation after training.
+`metrics.better_evaluation`), which `selected` returns for the evaluation after training;
+`confirm_best` tests that choice once more against the last parameters on fresh, common episodes
+(the CLI does, after the last chunk).
 
 The PPO ratio is computed on the policy's own proposal a_raw: the filter is treated as part of
 the environment, so pi(a_raw | s) is the probability of the action actually sampled and the
@@ -76,6 +78,7 @@ class Trainer(NamedTuple):
     act: Callable[..., Action]  # (params, stats, state, key, iteration=None, cert_buffers=None)
     env_step: Callable[..., EnvStep]  # (ts, state, key or None): act, then env.step
     selected: Callable[[TrainState], TrainState]  # the state with its best evaluation's parameters
+    confirm_best: Callable[..., TrainState]  # (ts, best_ev, last_ev): keep_best's choice tested again
     train_iters: Callable[[TrainState], TrainState]  # run_chunk's iterations alone
     close_chunk: Callable[..., tuple[TrainState, ChunkMetrics]]  # (ts, evaluation) -> run_chunk's output
     parts: Parts  # what the stages are bound to
@@ -229,6 +232,25 @@ def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True
     return jax.tree.map(lambda n, b: jnp.where(wins, n, b), new, ts.best)
 
 
+def confirm_best(parts: Parts, ts: TrainState, best_ev: dict[str, Array], last_ev: dict[str, Array]) -> TrainState:
+    """ts with keep_best's choice put to a second, paired test: the last parameters replace the
+    kept ones where, on the same fresh episodes (`best_ev` of `selected(ts)`, `last_ev` of ts,
+    common keys), they do at least as well by keep_best's order (ties to the last).
+
+    The kept evaluation is the best of many noisy ones, so its score is biased upward: on the
+    unicycle a seed kept from an evaluation that read 1.000 reached the goal on 0.993 of 1,024
+    fresh episodes where its last parameters, settled by the learning-rate decay, reached it on all.
+    A regression late in training still loses to the kept parameters, which is what keep_best
+    is for. Without keep_best, ts as it is."""
+    if ts.best is None:
+        return ts
+    rescored = ts.best.replace(
+        ret=jnp.mean(best_ev["return"]), cost=jnp.mean(best_ev["cost"]),
+        violation_free=jnp.all(best_ev["cost_steps"] == 0),
+    )
+    return ts.replace(best=keep_best(parts, ts.replace(best=rescored), last_ev))
+
+
 def violation_free_first(parts: Parts) -> bool:
     """Whether keep_best ranks a violation-free evaluation first (`keep_best_violation_free`;
     auto: where the barrier is learned from the cost alone)."""
@@ -289,7 +311,7 @@ def make_trainer(config: Config, env: Env, mesh: Mesh | None = None) -> Trainer:
     return Trainer(
         config=config, init=bound(init_state), iteration=bound(iteration), evaluate=bound(evaluate),
         run_chunk=bound(run_chunk), metrics=bound(chunk_metrics), collect=bound(collect),
-        act=bound(act), env_step=bound(env_step), selected=bound(selected),
+        act=bound(act), env_step=bound(env_step), selected=bound(selected), confirm_best=bound(confirm_best),
         train_iters=bound(train_iters), close_chunk=bound(close_chunk), parts=parts,
     )
 

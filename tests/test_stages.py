@@ -216,6 +216,35 @@ def test_keep_best_puts_a_violation_free_evaluation_first_where_asked():
         assert evaluations[int(best.params["name"])][0] == kept, (first_key, experience, int(best.params["name"]))
 
 
+def test_confirm_best_keeps_the_last_parameters_unless_they_do_worse():
+    """keep_best's choice A (kept from a lucky evaluation, return 10) against the last
+    parameters L on common fresh episodes: L replaces A where it does at least as well (a tie
+    goes to L), A stays where L does worse (a late regression), and the kept score becomes A's
+    fresh one. Without keep_best the state passes as it is."""
+    from nblc_jax.train_state import Best
+    from nblc_jax.trainer import confirm_best
+
+    class TS(SimpleNamespace):
+        def replace(self, **kw):
+            return TS(**{**vars(self), **kw})
+
+    def ev(ret):
+        return {"return": jnp.full(4, float(ret)), "cost": jnp.zeros(4), "cost_steps": jnp.zeros(4, jnp.int32)}
+
+    parts = SimpleNamespace(config=SimpleNamespace(cost_limit=1.0, keep_best_violation_free="off"),
+                            spec=SimpleNamespace(lyapunov=None, needs_cost=False), experience=False, warmup_iters=0)
+    best = Best({"name": jnp.asarray(0)}, None, None, jnp.asarray(10.0), jnp.asarray(0.0), jnp.asarray(3), jnp.asarray(True))
+    ts = TS(params={"name": jnp.asarray(1)}, obs_stats=None, cert_buffers=None,
+            totals=SimpleNamespace(env_steps=jnp.asarray(9)), iteration=jnp.asarray(9), best=best)
+    for fresh_best, fresh_last, kept, steps in [(8.0, 8.0, 1, 9), (8.0, 8.5, 1, 9), (8.0, 7.9, 0, 3)]:
+        eager = confirm_best(parts, ts, ev(fresh_best), ev(fresh_last)).best
+        jitted = jax.jit(lambda b, l: confirm_best(parts, ts, b, l).best)(ev(fresh_best), ev(fresh_last))
+        for out in (eager, jitted):
+            assert int(out.params["name"]) == kept and int(out.env_steps) == steps, (fresh_best, fresh_last)
+            assert float(out.ret) == (fresh_last if kept else fresh_best)
+    assert confirm_best(parts, ts.replace(best=None), ev(1.0), ev(2.0)).best is None
+
+
 def test_first_failing_step_names_what_went_non_finite_first():
     """Metrics stacked over 2 epochs x 3 minibatches: the gradient norm is NaN from step 4 on
     (epoch 1, minibatch 0), the loss from step 5 on: the first failing step names the gradient."""
