@@ -216,6 +216,12 @@ def train_iters(parts: Parts, ts: TrainState) -> TrainState:
 
 
 # ---------------------------------------------------------------------------- chunks, keep_best
+def evaluation_score(ev: dict[str, Array]) -> tuple[Array, Array, Array]:
+    """What keep_best ranks an evaluation by: its mean episode return, its mean episode cost,
+    and whether no episode had a cost."""
+    return jnp.mean(ev["return"]), jnp.mean(ev["cost"]), jnp.all(ev["cost_steps"] == 0)
+
+
 def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True) -> Best:
     """ts.best, replaced by ts's parameters where the evaluation `ev` beats it.
 
@@ -223,7 +229,7 @@ def keep_best(parts: Parts, ts: TrainState, ev: dict[str, Array], candidate=True
     is the one the final evaluation runs, so only evaluations under it are candidates."""
     settled_from = parts.warmup_iters if parts.spec.lyapunov == "soft" else 0
     cost_limit = parts.config.cost_limit if parts.spec.needs_cost else None
-    ret, cost, clean = jnp.mean(ev["return"]), jnp.mean(ev["cost"]), jnp.all(ev["cost_steps"] == 0)
+    ret, cost, clean = evaluation_score(ev)
     wins = better_evaluation(ret, cost, ts.best.ret, ts.best.cost, cost_limit)
     if violation_free_first(parts):
         wins = jnp.where(clean != ts.best.violation_free, clean, wins)
@@ -244,10 +250,8 @@ def confirm_best(parts: Parts, ts: TrainState, best_ev: dict[str, Array], last_e
     is for. Without keep_best, ts as it is."""
     if ts.best is None:
         return ts
-    rescored = ts.best.replace(
-        ret=jnp.mean(best_ev["return"]), cost=jnp.mean(best_ev["cost"]),
-        violation_free=jnp.all(best_ev["cost_steps"] == 0),
-    )
+    ret, cost, clean = evaluation_score(best_ev)
+    rescored = ts.best.replace(ret=ret, cost=cost, violation_free=clean)
     return ts.replace(best=keep_best(parts, ts.replace(best=rescored), last_ev))
 
 
